@@ -1,0 +1,3 @@
+from beverse.cli import main
+
+raise SystemExit(main())

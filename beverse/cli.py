@@ -1,0 +1,42 @@
+"""The ``beverse`` command line: one sub-command per module, each with ``add_arguments`` and ``main``."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# sub-command -> (module implementing add_arguments(parser) and main(args) -> int, help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "info": ("beverse.info", "model summary: parameters, state-dict keys, GFLOPs"),
+    "generate": ("beverse.data.generate_cli", "write a synthetic nuScenes-schema dataroot"),
+    "train": ("beverse.train", "train a preset"),
+    "eval": ("beverse.evaluate", "evaluate a checkpoint (det / map / motion metrics)"),
+    "serve": ("app.cli", "run BEVerse Studio (FastAPI + viser + rerun)"),
+    "record": ("viewers.record_cli", "write a rerun .rrd recording of a scene"),
+    "bench": ("bench.cli", "run a benchmark"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="beverse", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (_, help_text) in COMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in COMMANDS:
+        build_parser().parse_args(argv)  # prints usage / error and exits
+        return 2
+    name, rest = argv[0], argv[1:]
+    module = importlib.import_module(COMMANDS[name][0])
+    parser = argparse.ArgumentParser(prog=f"beverse {name}", description=COMMANDS[name][1])
+    module.add_arguments(parser)
+    args = parser.parse_args(rest)
+    return int(module.main(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
