@@ -8,12 +8,15 @@ from __future__ import annotations
 from collections import OrderedDict
 from dataclasses import dataclass
 import hashlib
+import warnings
 
 import torch
 import torch.nn as nn
 
 from beverse.config import BEVGrid, ViewTransformerConfig
 from beverse.geometry import make_frustum
+
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
 
 
 @dataclass
@@ -132,7 +135,7 @@ class PoolingPlan:
         """depth ``[N, D, fH, fW]``, context ``[N, C, fH, fW]`` -> BEV ``[C*nz, H, W]``."""
         c = context.shape[1]
         vals = depth.new_zeros(self.n_pairs).index_add_(0, self.pair_index, depth.reshape(-1)[self.depth_index])
-        mat = torch.sparse_csr_tensor(self.crow, self.col, vals, (self.cells, self.pixels))
+        mat = torch.sparse_csr_tensor(self.crow, self.col, vals, (self.cells, self.pixels), check_invariants=False)
         feat = context.permute(0, 2, 3, 1).reshape(-1, c)
         out = (mat @ feat).view(*self.grid.nx[::-1], c)  # [nz, ny, nx, C]
         return out.permute(3, 0, 1, 2).reshape(c * self.grid.nx[2], self.grid.nx[1], self.grid.nx[0])

@@ -1,0 +1,132 @@
+"""Checkpoint loading and saving.
+
+Official BEVerse checkpoints are mmcv dicts ``{"meta": ..., "state_dict": {...}}`` (possibly ``module.``-prefixed
+keys from DistributedDataParallel). Everything is loaded with ``torch.load(..., weights_only=True)``: a pickle that
+tries to run code is refused. Loading is strict by default and reports every missing, unexpected and mis-shaped key.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn as nn
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint could not be read or does not fit the model; the message says which and why."""
+
+
+@dataclass
+class LoadReport:
+    """What a load found. ``ok`` is True when keys and shapes match exactly."""
+
+    path: str
+    missing: list[str] = field(default_factory=list)
+    unexpected: list[str] = field(default_factory=list)
+    mismatched: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)  # key, ckpt, model
+    nonfinite: list[str] = field(default_factory=list)
+    loaded: int = 0
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not (self.missing or self.unexpected or self.mismatched)
+
+    def summary(self, limit: int = 20) -> str:
+        lines = [f"checkpoint {self.path}: {self.loaded} tensors loaded"]
+        for title, items in (("missing in checkpoint", self.missing), ("unexpected in checkpoint", self.unexpected)):
+            if items:
+                lines.append(f"{len(items)} {title}:")
+                lines += [f"  {k}" for k in items[:limit]] + ([f"  ... and {len(items) - limit} more"] if len(items) > limit else [])
+        if self.mismatched:
+            lines.append(f"{len(self.mismatched)} with a different shape (checkpoint vs model):")
+            lines += [f"  {k}: {tuple(a)} vs {tuple(b)}" for k, a, b in self.mismatched[:limit]]
+        if self.nonfinite:
+            lines.append(f"{len(self.nonfinite)} tensors contain NaN/Inf: " + ", ".join(self.nonfinite[:limit]))
+        return "\n".join(lines)
+
+
+def read_state_dict(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Read a checkpoint file safely; returns (state dict with ``module.`` stripped, meta dict)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(f"checkpoint {path} was refused by the safe loader (weights_only=True): "
+                              f"it holds objects other than tensors and plain containers ({exc})") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {path} is corrupt or truncated: {exc}") from None
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"checkpoint {path} holds a {type(obj).__name__}, not a state dict")
+    meta = obj.get("meta", {}) if isinstance(obj.get("meta", {}), dict) else {}
+    sd = obj.get("state_dict", obj.get("model", obj))
+    if not isinstance(sd, dict) or not sd:
+        raise CheckpointError(f"checkpoint {path} has no state_dict")
+    out: dict[str, torch.Tensor] = {}
+    for k, v in sd.items():
+        if not isinstance(v, torch.Tensor):
+            if k in ("meta", "optimizer", "epoch", "iter"):
+                continue
+            raise CheckpointError(f"checkpoint {path}: entry {k!r} is a {type(v).__name__}, not a tensor")
+        out[k[len("module."):] if k.startswith("module.") else k] = v
+    return out, meta
+
+
+def compare_state_dict(model: nn.Module, sd: dict[str, torch.Tensor], path: str = "<memory>") -> LoadReport:
+    """Key-by-key comparison of a state dict against a model."""
+    own = model.state_dict()
+    rep = LoadReport(path=path)
+    rep.missing = [k for k in own if k not in sd]
+    rep.unexpected = [k for k in sd if k not in own]
+    rep.mismatched = [(k, tuple(sd[k].shape), tuple(own[k].shape)) for k in own if k in sd and sd[k].shape != own[k].shape]
+    rep.nonfinite = [k for k, v in sd.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    return rep
+
+
+def load_checkpoint(model: nn.Module, path: str | os.PathLike, strict: bool = True,
+                    allow_nonfinite: bool = False) -> LoadReport:
+    """Load ``path`` into ``model``. Strict: any missing / unexpected / mis-shaped key raises a
+    :class:`CheckpointError` with the full report and leaves the model untouched. Non-finite weights are refused
+    unless ``allow_nonfinite``."""
+    sd, meta = read_state_dict(path)
+    rep = compare_state_dict(model, sd, str(path))
+    rep.meta = meta
+    if strict and not rep.ok:
+        raise CheckpointError("checkpoint does not match the model\n" + rep.summary())
+    if rep.nonfinite and not allow_nonfinite:
+        raise CheckpointError("checkpoint has non-finite weights\n" + rep.summary())
+    bad = {k for k, *_ in rep.mismatched}
+    usable = {k: v for k, v in sd.items() if k in model.state_dict() and k not in bad}
+    model.load_state_dict(usable, strict=False)
+    rep.loaded = len(usable)
+    return rep
+
+
+def save_checkpoint(model: nn.Module, path: str | os.PathLike, meta: dict[str, Any] | None = None,
+                    extra: dict[str, Any] | None = None) -> None:
+    """Write an mmcv-style checkpoint atomically (temp file in the same folder, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    obj = {"meta": meta or {}, "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}, **(extra or {})}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def manifest_lines(model: nn.Module) -> list[str]:
+    """``name<TAB>shape<TAB>dtype`` per state-dict entry (the format of ``official_keys_*.tsv``)."""
+    return [f"{k}\t{','.join(str(s) for s in v.shape)}\t{str(v.dtype).replace('torch.', '')}"
+            for k, v in model.state_dict().items()]
