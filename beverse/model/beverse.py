@@ -128,6 +128,10 @@ class BEVerse(nn.Module):
         """
         out = StageOutputs()
         t = out.timings
+        imgs = batch["imgs"]
+        if imgs.dim() != 6 or tuple(imgs.shape[-3:]) != (3, *self.cfg.image_encoder.image_size):
+            raise ValueError(f"imgs must be [B, S, N, 3, {self.cfg.image_encoder.image_size[0]}, "
+                             f"{self.cfg.image_encoder.image_size[1]}] for preset {self.cfg.name}, got {tuple(imgs.shape)}")
         with _Timer(t, "image_encoder"):
             out.image_features = self.image_view_encoder(batch["imgs"])
         if stop_after <= Stage.IMAGE_FEATURES:

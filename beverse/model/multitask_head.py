@@ -29,14 +29,15 @@ class MultiTaskHead(nn.Module):
         enc_names = (SHARED,) if cfg.shared_feature else self.tasks
         self.taskfeat_encoders = nn.ModuleDict({t: BevEncode(cfg.in_channels, cfg.task_encoder) for t in enc_names})
         c = cfg.task_encoder.out_channels
-        decoders: dict[str, nn.Module] = {}
-        if cfg.map is not None:
-            decoders["map"] = MapHead(c, cfg.map)
+        # the official head registers its decoders in the order 3dod, map, motion (encoders: map, 3dod, motion)
+        decoders = nn.ModuleDict()
         if cfg.det is not None:
             decoders["3dod"] = CenterHead(c, cfg.det)
+        if cfg.map is not None:
+            decoders["map"] = MapHead(c, cfg.map)
         if cfg.motion is not None:
             decoders["motion"] = MotionHead(c, cfg.motion)
-        self.task_decoders = nn.ModuleDict({t: decoders[t] for t in self.tasks})
+        self.task_decoders = decoders
         self.grid_sampler = GridSampler(source_grid)
 
     def default_grids(self) -> dict[str, BEVGrid]:
