@@ -63,6 +63,11 @@ def summary(cfg: BEVerseConfig, with_flops: bool = True) -> dict:
         info["gflops"] = round(fl["total"], 1)
         info["gflops_by_stage"] = {k: round(v, 2) for k, v in fl.items() if k != "total"}
         info["gmacs"] = round(fl["total"] / 2, 1)
+        # per new keyframe when the past frames' image features are cached: images of one frame only
+        past = (cfg.receptive_field - 1) / cfg.receptive_field
+        streaming = fl["total"] - past * (fl["image_encoder"] + fl["view_transformer"])
+        info["gflops_streaming"] = round(streaming, 1)
+        info["gmacs_streaming"] = round(streaming / 2, 1)
     return info
 
 
@@ -91,7 +96,8 @@ def main(args: argparse.Namespace) -> int:
     ins = info["input_size"]
     print(f"input: {ins['frames']} frames x {ins['cameras']} cameras x {ins['height']}x{ins['width']}")
     if "gflops" in info:
-        print(f"GFLOPs (2 per MAC): {info['gflops']:.1f}  ({info['gmacs']:.1f} GMACs)")
+        print(f"GFLOPs (2 per MAC): {info['gflops']:.1f}  ({info['gmacs']:.1f} GMACs); per streamed keyframe "
+              f"(past image features cached): {info['gflops_streaming']:.1f} ({info['gmacs_streaming']:.1f} GMACs)")
         for k, v in info["gflops_by_stage"].items():
             print(f"  {k:<16} {v:>10.2f}")
     return 0
