@@ -53,7 +53,7 @@ class UpConcatConv(nn.Module):
 class FPN_LSS(nn.Module):  # noqa: N801 (paper / checkpoint name)
     """FPN_LSS neck: ``[stride-16 map [B, C16, H/16, W/16], stride-32 map [B, C32, H/32, W/32]]`` -> ``[B, out, H/16, W/16]``.
 
-    ``in_channels`` = C16 + C32 (1152 for Swin-T/S, 384 for ResNet-18).
+    ``in_channels`` = C16 + C32 (1152 for Swin-T/S, 768 for ResNet-18/34).
     """
 
     def __init__(self, in_channels: int, out_channels: int):

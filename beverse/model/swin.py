@@ -137,15 +137,20 @@ class WindowMSA(nn.Module):
         return bias.view(n, n, self.num_heads).permute(2, 0, 1)
 
     def forward(self, windows: Tensor, mask: Tensor | None = None) -> Tensor:
-        """``windows [B, nW, N, C]``, optional additive ``mask [nW, N, N]`` -> ``[B, nW, N, C]``."""
+        """``windows [B, nW, N, C]``, optional additive ``mask [nW, N, N]`` -> ``[B, nW, N, C]``.
+
+        SDPA runs on 4-D ``[B*nW, heads, N, hd]`` with a materialised ``[B*nW, heads, N, N]`` bias: on CPU this is
+        about 2x faster than 5-D inputs or a broadcast (stride-0) bias.
+        """
         b, nw, n, c = windows.shape
-        qkv = self.qkv(windows).view(b, nw, n, 3, self.num_heads, c // self.num_heads)
-        q, k, v = qkv.permute(3, 0, 1, 4, 2, 5).unbind(0)  # each [B, nW, heads, N, hd]
-        bias = self.relative_position_bias()  # [heads, N, N]
+        qkv = self.qkv(windows).view(b * nw, n, 3, self.num_heads, c // self.num_heads)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # each [B*nW, heads, N, hd]
+        bias = self.relative_position_bias().unsqueeze(0)  # [1, heads, N, N]
         if mask is not None:
-            bias = bias.unsqueeze(0) + mask.unsqueeze(1)  # [nW, heads, N, N]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias.to(q.dtype), scale=self.scale)
-        return self.proj(out.transpose(2, 3).reshape(b, nw, n, c))
+            bias = bias + mask.unsqueeze(1)  # [nW, heads, N, N]
+        bias = bias.to(q.dtype).unsqueeze(0).expand(b, nw, -1, -1, -1).reshape(b * nw, self.num_heads, n, n)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=self.scale)
+        return self.proj(out.transpose(1, 2).reshape(b, nw, n, c))
 
 
 class ShiftWindowMSA(nn.Module):
