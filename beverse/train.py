@@ -1,0 +1,599 @@
+"""``beverse train``: the BEVerse training recipe (spec 6, 7.2, 11).
+
+AdamW (weight decay 0.01), gradient clipping (L2 norm 35), the one-cycle lr / beta1 schedule of
+:mod:`beverse.schedule` applied per iteration, the task-weighted losses of :mod:`beverse.losses`, motion labels
+aligned to the present frame (:func:`beverse.data.labels.align_motion_labels`) before the loss and fed to the
+future distribution, optional CBGS class-balanced resampling, optional ImageNet backbone initialisation.
+
+Checkpoints (``OUT/latest.pth`` and ``OUT/epoch_<k>.pth``, written atomically) carry the model, optimizer, schedule
+position and iteration; ``--resume`` continues at that iteration. Every iteration re-seeds the random generators
+from (seed, rank, iteration), so with ``--workers 0`` a resumed run repeats exactly what an uninterrupted run does
+(with workers the data augmentation of a resumed epoch may differ). ``OUT/log.jsonl`` receives one JSON line per
+log step (window means of every loss), ``OUT/config.json`` the configuration.
+
+Distributed: launched by ``torchrun`` (``RANK`` / ``WORLD_SIZE`` in the environment) it uses torch.distributed
+(gloo on CPU, nccl on CUDA), DistributedDataParallel, SyncBatchNorm on CUDA and a per-rank sampler.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+from tqdm import tqdm
+
+from beverse.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from beverse.config import CLASS_NAMES, BEVerseConfig, ResNetConfig, SwinConfig, get_config
+from beverse.losses import (TASK_DET, TASK_MAP, TASK_MOTION, det_loss, det_targets, map_loss, motion_loss,
+                            scale_task_losses)
+from beverse.model.beverse import BEVerse
+from beverse.schedule import OneCycleScheduler
+
+# ---------------------------------------------------------------------------------------------------------------
+# Recipe constants (spec 1.2 / 11)
+# ---------------------------------------------------------------------------------------------------------------
+BASE_LR: float = 2e-4
+WEIGHT_DECAY: float = 0.01
+GRAD_CLIP_NORM: float = 35.0
+EPOCHS: int = 20
+PAPER_BATCH_SIZE: dict[str, int] = {"tiny": 2, "small": 1, "tiny-1f": 8, "small-1f": 4}
+"""Samples per GPU of the official configs; other presets default to :data:`DEFAULT_BATCH_SIZE`."""
+DEFAULT_BATCH_SIZE: int = 2
+
+LATEST = "latest.pth"
+LOG_FILE = "log.jsonl"
+CONFIG_FILE = "config.json"
+
+# Batch keys read here (produced by beverse.data.dataset.collate).
+GT_BOXES, GT_LABELS, SEMANTIC_INDICES = "gt_bboxes_3d", "gt_labels_3d", "semantic_indices"
+FUTURE_EGOMOTIONS, IMG_IS_VALID, AUG_TRANSFORM = "future_egomotions", "img_is_valid", "aug_transform"
+MOTION_SEGMENTATION, MOTION_INSTANCE = "motion_segmentation", "motion_instance"
+INSTANCE_CENTERNESS, INSTANCE_OFFSET, INSTANCE_FLOW = "instance_centerness", "instance_offset", "instance_flow"
+RAW_MOTION_KEYS: tuple[str, ...] = (MOTION_SEGMENTATION, MOTION_INSTANCE, INSTANCE_CENTERNESS, INSTANCE_OFFSET,
+                                    INSTANCE_FLOW)
+# names used by beverse.losses.motion_loss for the aligned labels
+LOSS_MOTION_KEYS: dict[str, str] = {MOTION_SEGMENTATION: "segmentation", MOTION_INSTANCE: "instance",
+                                    INSTANCE_CENTERNESS: "centerness", INSTANCE_OFFSET: "offset",
+                                    INSTANCE_FLOW: "flow"}
+FUTURE_INPUT_KEYS: tuple[str, ...] = (MOTION_SEGMENTATION, INSTANCE_CENTERNESS, INSTANCE_OFFSET, INSTANCE_FLOW)
+"""Per future frame the 6 channels fed to the future distribution: seg, centerness, offset (2), flow (2)."""
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="preset name (beverse.config.PRESETS)")
+    parser.add_argument("--dataroot", required=True, help="nuScenes-schema dataroot")
+    parser.add_argument("--version", default=None, help="table folder, e.g. v1.0-mini (default: the only v1.0-*)")
+    parser.add_argument("--split", default="train", help="scene split to train on")
+    parser.add_argument("--out", required=True, help="output folder (checkpoints, log.jsonl, config.json)")
+    parser.add_argument("--epochs", type=int, default=EPOCHS)
+    parser.add_argument("--max-iters", type=int, default=None,
+                        help="total iterations (overrides --epochs; the schedule spans this many)")
+    parser.add_argument("--batch-size", type=int, default=None, help="samples per process (default: the paper's)")
+    parser.add_argument("--lr", type=float, default=BASE_LR, help="base learning rate")
+    parser.add_argument("--workers", type=int, default=0, help="data loader worker processes")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", default=None, help="checkpoint written by this command to continue from")
+    parser.add_argument("--swin-imagenet", default=None,
+                        help="ImageNet backbone weights (official Swin release, or torchvision ResNet), non-strict")
+    parser.add_argument("--cbgs", action="store_true", help="CBGS class-balanced resampling of the train set")
+    parser.add_argument("--log-every", type=int, default=10, help="iterations per log line")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="beverse train", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return parser
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """Parse ``beverse train`` arguments (for tests and scripts)."""
+    return build_parser().parse_args(list(argv))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Distributed setup
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DistInfo:
+    """Process placement: ``rank`` of ``world_size`` processes, ``device`` of this process."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def launched_by_torchrun() -> bool:
+    """True when the environment of ``torchrun`` is present (RANK and WORLD_SIZE)."""
+    return "RANK" in os.environ and "WORLD_SIZE" in os.environ
+
+
+def setup_distributed() -> DistInfo:
+    """Initialise torch.distributed when launched by torchrun (gloo on CPU, nccl on CUDA); pick the device."""
+    cuda = torch.cuda.is_available()
+    if not launched_by_torchrun():
+        return DistInfo(device=torch.device("cuda" if cuda else "cpu"))
+    rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    local_rank = int(os.environ.get("LOCAL_RANK", rank))
+    if cuda:
+        torch.cuda.set_device(local_rank)
+        device = torch.device("cuda", local_rank)
+    else:
+        device = torch.device("cpu")
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if cuda else "gloo")
+    return DistInfo(rank, world, local_rank, device)
+
+
+def teardown_distributed() -> None:
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def seed_everything(seed: int, rank: int = 0, iteration: int = -1) -> None:
+    """Seed torch, numpy and random from (seed, rank, iteration) (iteration -1: the run's start)."""
+    state = np.random.SeedSequence([seed, rank, iteration + 1]).generate_state(2)
+    value = int(state[0]) | (int(state[1]) << 32)
+    torch.manual_seed(value)
+    np.random.seed(int(state[0]))
+    random.seed(value)
+
+
+def _worker_init(worker_id: int) -> None:
+    """Data-loader worker seeding: numpy / random from the worker's torch seed (torch seeds workers itself)."""
+    seed = torch.initial_seed() % 2 ** 32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Samplers
+# ---------------------------------------------------------------------------------------------------------------
+def cbgs_indices(sample_classes: Sequence[Sequence[int]], num_classes: int,
+                 rng: np.random.Generator) -> list[int]:
+    """CBGS resampling (mmdet3d ``CBGSDataset``, spec 7.2).
+
+    For each class c, the list of samples containing it is drawn with replacement ``int(n_c * r_c)`` times with
+    ``r_c = (1 / num_classes) / (n_c / sum_k n_k)``; the draws of all classes are concatenated. Classes without any
+    sample are skipped (mmdet3d would divide by zero).
+    """
+    per_class: list[list[int]] = [[] for _ in range(num_classes)]
+    for idx, classes in enumerate(sample_classes):
+        for c in sorted(set(int(c) for c in classes)):
+            if 0 <= c < num_classes:
+                per_class[c].append(idx)
+    duplicated = sum(len(v) for v in per_class)
+    if duplicated == 0:
+        raise ValueError("CBGS: no sample contains any class")
+    out: list[int] = []
+    for members in per_class:
+        if not members:
+            continue
+        ratio = (1.0 / num_classes) / (len(members) / duplicated)
+        out += rng.choice(members, int(len(members) * ratio)).tolist()
+    return out
+
+
+class ClassBalancedSampler(Sampler[int]):
+    """A fixed CBGS-resampled index list, shuffled each epoch (seed + epoch) and split over ranks like
+    :class:`DistributedSampler` (padded by wrapping to a multiple of ``world_size``)."""
+
+    def __init__(self, indices: Sequence[int], seed: int = 0, rank: int = 0, world_size: int = 1,
+                 shuffle: bool = True) -> None:
+        if not indices:
+            raise ValueError("ClassBalancedSampler needs at least one index")
+        self.indices = list(indices)
+        self.seed, self.rank, self.world_size, self.shuffle = seed, rank, world_size, shuffle
+        self.epoch = 0
+        self.num_samples = math.ceil(len(self.indices) / world_size)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __iter__(self) -> Iterator[int]:
+        order = list(range(len(self.indices)))
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed + self.epoch)
+            order = torch.randperm(len(order), generator=g).tolist()
+        total = self.num_samples * self.world_size
+        order = (order * math.ceil(total / len(order)))[:total]
+        return iter([self.indices[i] for i in order[self.rank:total:self.world_size]])
+
+    def __len__(self) -> int:
+        return self.num_samples
+
+
+class SkipFirst(Sampler[int]):
+    """The indices of ``base`` without the first ``skip`` ones (resuming in the middle of an epoch)."""
+
+    def __init__(self, base: Sampler[int], skip: int) -> None:
+        self.base, self.skip = base, skip
+
+    def __iter__(self) -> Iterator[int]:
+        it = iter(self.base)
+        for _ in range(self.skip):
+            next(it, None)
+        return it
+
+    def __len__(self) -> int:
+        return max(0, len(self.base) - self.skip)  # type: ignore[arg-type]
+
+
+def dataset_sample_classes(dataset: Any) -> list[list[int]]:
+    """Per sample the class ids of its valid GT boxes, from ``dataset.get_cat_ids(idx)`` (mmdet3d name)."""
+    getter = getattr(dataset, "get_cat_ids", None)
+    if getter is None:
+        raise TypeError(f"--cbgs needs a dataset with get_cat_ids(idx); {type(dataset).__name__} has none")
+    return [list(getter(i)) for i in range(len(dataset))]
+
+
+def build_sampler(dataset: Any, cbgs: bool, seed: int, info: DistInfo) -> Sampler[int]:
+    """CBGS or plain shuffling sampler for this rank (both deterministic given seed and ``set_epoch``)."""
+    if cbgs:
+        indices = cbgs_indices(dataset_sample_classes(dataset), len(CLASS_NAMES), np.random.default_rng(seed))
+        return ClassBalancedSampler(indices, seed, info.rank, info.world_size)
+    return DistributedSampler(dataset, num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=seed)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Batches, labels and losses
+# ---------------------------------------------------------------------------------------------------------------
+def to_device(obj: Any, device: torch.device) -> Any:
+    """Move every tensor of a (nested) batch to ``device``."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(device, non_blocking=True)
+    if isinstance(obj, Mapping):
+        return {k: to_device(v, device) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(to_device(v, device) for v in obj)
+    return obj
+
+
+def aligned_motion_labels(batch: Mapping[str, Any], cfg: BEVerseConfig, augmented: bool = True
+                          ) -> dict[str, torch.Tensor]:
+    """The batch's raw motion labels warped into the present frame (spec 7.6), keyed as in the batch.
+
+    ``augmented``: conjugate by the batch's ``aug_transform`` (training); evaluation targets use the identity.
+    """
+    from beverse.data.labels import align_motion_labels
+
+    raw = {k: batch[k] for k in RAW_MOTION_KEYS if k in batch}
+    if not raw or cfg.head.motion is None:
+        return {}
+    aug = batch.get(AUG_TRANSFORM) if augmented else None
+    return align_motion_labels(raw, batch[FUTURE_EGOMOTIONS], aug, cfg.head.motion.grid)
+
+
+def future_distribution_inputs(aligned: Mapping[str, torch.Tensor], n_future: int) -> torch.Tensor:
+    """``[B, 6 n_future, H, W]``: frames t+1..t+n of [seg, centerness, offset_row, offset_col, flow_row,
+    flow_col] (raw values, 255 included [quirk 15])."""
+    parts = []
+    for key in FUTURE_INPUT_KEYS:
+        x = aligned[key].float()
+        parts.append(x.unsqueeze(2) if x.dim() == 4 else x)
+    stacked = torch.cat(parts, dim=2)[:, 1:1 + n_future]  # [B, n_future, 6, H, W]
+    return stacked.flatten(1, 2)
+
+
+def task_losses(cfg: BEVerseConfig, outputs: Mapping[str, Any], batch: Mapping[str, Any],
+                aligned_motion: Mapping[str, torch.Tensor]) -> dict[str, dict[str, torch.Tensor]]:
+    """Unweighted losses per enabled task (``{"3dod": {...}, "map": {...}, "motion": {...}}``)."""
+    head = cfg.head
+    out: dict[str, dict[str, torch.Tensor]] = {}
+    if head.det is not None:
+        targets = det_targets(list(batch[GT_BOXES]), list(batch[GT_LABELS]), head.det)
+        out[TASK_DET] = det_loss(outputs[TASK_DET], targets, head.det)
+    if head.map is not None:
+        out[TASK_MAP] = map_loss(outputs[TASK_MAP], batch[SEMANTIC_INDICES], head.map)
+    if head.motion is not None:
+        labels = {LOSS_MOTION_KEYS[k]: v for k, v in aligned_motion.items()}
+        out[TASK_MOTION] = motion_loss(outputs[TASK_MOTION], labels, batch[FUTURE_EGOMOTIONS],
+                                       batch[IMG_IS_VALID], head.motion)
+    return out
+
+
+def forward_losses(model: nn.Module, cfg: BEVerseConfig, batch: Mapping[str, Any], device: torch.device
+                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One training forward: align motion labels (on the batch's device before the move), run the model with the
+    future labels, compute the task-weighted losses. Returns (total loss, every scaled entry)."""
+    aligned = aligned_motion_labels(batch, cfg, augmented=True)
+    batch = to_device(batch, device)
+    aligned = to_device(aligned, device)
+    motion_kwargs = None
+    if cfg.head.motion is not None and cfg.n_future > 0 and aligned:
+        motion_kwargs = {"future_distribution_inputs": future_distribution_inputs(aligned, cfg.n_future)}
+    outputs = model(batch, motion_kwargs=motion_kwargs).outputs
+    scaled = scale_task_losses(task_losses(cfg, outputs, batch, aligned), cfg.head)
+    terms = [v.reshape(()) for k, v in scaled.items() if "loss" in k]
+    return torch.stack(terms).sum(), scaled
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Model initialisation
+# ---------------------------------------------------------------------------------------------------------------
+def load_imagenet_backbone(model: BEVerse, path: str | os.PathLike) -> tuple[list[str], list[str]]:
+    """Non-strict ImageNet initialisation of ``model.img_backbone``: the official Microsoft Swin release
+    (converted with ``convert_imagenet_swin``) for a Swin backbone, a torchvision state dict for ResNet.
+
+    Returns (missing, unexpected) key lists of the backbone load.
+    """
+    from beverse.model.resnet import convert_torchvision_resnet
+    from beverse.model.swin import convert_imagenet_swin
+
+    obj = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{path}: expected a state dict, found {type(obj).__name__}")
+    backbone_cfg = model.cfg.image_encoder.backbone
+    if isinstance(backbone_cfg, SwinConfig):
+        sd = convert_imagenet_swin(obj)
+    elif isinstance(backbone_cfg, ResNetConfig):
+        sd = convert_torchvision_resnet(obj.get("state_dict", obj))
+    else:
+        raise TypeError(f"no ImageNet conversion for {type(backbone_cfg).__name__}")
+    own = model.img_backbone.state_dict()
+    usable = {k: v for k, v in sd.items() if k in own and own[k].shape == v.shape}
+    result = model.img_backbone.load_state_dict(usable, strict=False)
+    unexpected = sorted(set(sd) - set(usable))
+    return list(result.missing_keys), unexpected
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The trainer
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class LogWindow:
+    """Sums of the logged values since the last log line."""
+
+    sums: dict[str, float] = field(default_factory=dict)
+    count: int = 0
+    seconds: float = 0.0
+    data_seconds: float = 0.0
+
+    def add(self, values: Mapping[str, float], seconds: float, data_seconds: float) -> None:
+        for k, v in values.items():
+            self.sums[k] = self.sums.get(k, 0.0) + v
+        self.count += 1
+        self.seconds += seconds
+        self.data_seconds += data_seconds
+
+    def means(self) -> dict[str, float]:
+        return {k: v / max(self.count, 1) for k, v in self.sums.items()}
+
+
+def _default_collate() -> Callable[[list[Any]], Any]:
+    from beverse.data.dataset import collate
+    return collate
+
+
+def build_train_dataset(cfg: BEVerseConfig, args: argparse.Namespace) -> Dataset:
+    from beverse.data.dataset import BEVerseDataset
+    return BEVerseDataset(args.dataroot, args.version, cfg, args.split, train=True)
+
+
+class Trainer:
+    """Everything of one training run: model (DDP-wrapped when distributed), optimizer, schedule, data.
+
+    ``dataset`` / ``collate_fn`` / ``model`` may be given (tests); otherwise the dataset of ``args`` is built.
+    """
+
+    def __init__(self, cfg: BEVerseConfig, args: argparse.Namespace, dataset: Dataset | None = None,
+                 collate_fn: Callable[[list[Any]], Any] | None = None, model: BEVerse | None = None) -> None:
+        self.cfg, self.args = cfg, args
+        self.info = setup_distributed()
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        seed_everything(args.seed, self.info.rank)
+        self.out = Path(args.out)
+        self.dataset = dataset if dataset is not None else build_train_dataset(cfg, args)
+        self.collate_fn = collate_fn or _default_collate()
+        self.batch_size = args.batch_size or PAPER_BATCH_SIZE.get(cfg.name, DEFAULT_BATCH_SIZE)
+        self.sampler = build_sampler(self.dataset, args.cbgs, args.seed, self.info)
+        self.iters_per_epoch = math.ceil(len(self.sampler) / self.batch_size)  # type: ignore[arg-type]
+        if self.iters_per_epoch == 0:
+            raise ValueError("the training set is empty")
+        self.total_iters = args.max_iters or args.epochs * self.iters_per_epoch
+
+        module = model if model is not None else BEVerse(cfg)
+        if args.swin_imagenet:
+            missing, unexpected = load_imagenet_backbone(module, args.swin_imagenet)
+            self._print(f"ImageNet backbone init from {args.swin_imagenet}: "
+                        f"{len(missing)} missing, {len(unexpected)} unused keys")
+        module.to(self.info.device)
+        if self.info.distributed and self.info.device.type == "cuda":
+            module = nn.SyncBatchNorm.convert_sync_batchnorm(module)
+        self.module: BEVerse = module
+        self.model: nn.Module = module
+        if self.info.distributed:
+            ids = [self.info.local_rank] if self.info.device.type == "cuda" else None
+            self.model = nn.parallel.DistributedDataParallel(module, device_ids=ids, find_unused_parameters=True)
+        params = [p for p in module.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=WEIGHT_DECAY)
+        self.scheduler = OneCycleScheduler(self.optimizer, self.total_iters)
+        self.iteration = 0
+        if args.resume:
+            self.resume(args.resume)
+
+    # ---- utilities ------------------------------------------------------------------------------------------
+    def _print(self, msg: str) -> None:
+        if self.info.is_main:
+            tqdm.write(msg, file=sys.stderr)
+
+    def _barrier(self) -> None:
+        if self.info.distributed:
+            dist.barrier()
+
+    def _reduce_means(self, values: dict[str, float]) -> dict[str, float]:
+        """Average logged values over ranks (every rank calls this at the same iterations)."""
+        if not self.info.distributed or not values:
+            return values
+        keys = sorted(values)
+        t = torch.tensor([values[k] for k in keys], dtype=torch.float64,
+                         device=self.info.device if self.info.device.type == "cuda" else "cpu")
+        dist.all_reduce(t)
+        return {k: float(v) / self.info.world_size for k, v in zip(keys, t.tolist())}
+
+    # ---- checkpoints ----------------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> None:
+        """Atomic checkpoint of model, optimizer, schedule and position (main process only)."""
+        if not self.info.is_main:
+            return
+        meta = {"config": self.cfg.name, "iteration": self.iteration,
+                "epoch": self.iteration // self.iters_per_epoch, "total_iters": self.total_iters}
+        extra = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                 "iteration": self.iteration}
+        save_checkpoint(self.module, path, meta=meta, extra=extra)
+
+    def resume(self, path: str | os.PathLike) -> None:
+        """Restore model (strict), optimizer, schedule position and iteration from a checkpoint of :meth:`save`."""
+        load_checkpoint(self.module, path, strict=True)
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+        if "optimizer" not in obj or "iteration" not in obj:
+            raise CheckpointError(f"{path} has no optimizer / iteration: not a training checkpoint")
+        self.optimizer.load_state_dict(obj["optimizer"])
+        for group in self.optimizer.param_groups:  # the optimizer state may be on another device
+            for p in group["params"]:
+                for k, v in self.optimizer.state.get(p, {}).items():
+                    if isinstance(v, torch.Tensor) and k != "step":
+                        self.optimizer.state[p][k] = v.to(p.device)
+        if "scheduler" in obj:
+            self.scheduler.load_state_dict(obj["scheduler"])
+        self.iteration = int(obj["iteration"])
+        self._print(f"resumed from {path} at iteration {self.iteration}")
+
+    # ---- one step -------------------------------------------------------------------------------------------
+    def train_step(self, batch: Mapping[str, Any]) -> dict[str, float]:
+        """Forward, backward, clip, optimizer step at ``self.iteration``; returns the logged values."""
+        self.model.train()
+        self.scheduler.step(self.iteration)
+        total, scaled = forward_losses(self.model, self.cfg, batch, self.info.device)
+        if not torch.isfinite(total):
+            details = ", ".join(f"{k}={float(v):.4g}" for k, v in scaled.items())
+            raise FloatingPointError(f"non-finite loss at iteration {self.iteration}: {details}")
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        params = [p for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, GRAD_CLIP_NORM, norm_type=2.0)
+        self.optimizer.step()
+        values = {k: float(v.detach()) for k, v in scaled.items()}
+        values["loss"] = float(total.detach())
+        values["grad_norm"] = float(grad_norm)
+        self.iteration += 1
+        return values
+
+    # ---- the loop -------------------------------------------------------------------------------------------
+    def _loader(self, epoch: int, skip: int) -> DataLoader:
+        self.sampler.set_epoch(epoch)  # type: ignore[attr-defined]
+        sampler: Sampler[int] = SkipFirst(self.sampler, skip * self.batch_size) if skip else self.sampler
+        workers = self.args.workers
+        return DataLoader(self.dataset, batch_size=self.batch_size, sampler=sampler, num_workers=workers,
+                          collate_fn=self.collate_fn, pin_memory=self.info.device.type == "cuda",
+                          worker_init_fn=_worker_init if workers else None, drop_last=False)
+
+    def _write_config(self) -> None:
+        if not self.info.is_main:
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        payload = {"config": dataclasses.asdict(self.cfg), "args": {k: v for k, v in vars(self.args).items()},
+                   "world_size": self.info.world_size, "batch_size": self.batch_size,
+                   "iters_per_epoch": self.iters_per_epoch, "total_iters": self.total_iters}
+        (self.out / CONFIG_FILE).write_text(json.dumps(payload, indent=2, default=str))
+
+    def _log(self, window: LogWindow, epoch: int) -> dict[str, Any]:
+        means = self._reduce_means(window.means())
+        record = {"iteration": self.iteration, "epoch": epoch, "lr": self.scheduler.current_lr(),
+                  "beta1": self.scheduler.current_beta1(), **means,
+                  "sec_per_iter": window.seconds / max(window.count, 1),
+                  "data_sec_per_iter": window.data_seconds / max(window.count, 1)}
+        if self.info.is_main:
+            with open(self.out / LOG_FILE, "a") as fh:
+                fh.write(json.dumps(record) + "\n")
+        return record
+
+    def run(self) -> dict[str, Any]:
+        """Train until ``total_iters``; returns {"iteration", "last" (logged values), "records", paths}."""
+        self._write_config()
+        records: list[dict[str, Any]] = []
+        last: dict[str, float] = {}
+        log_every = max(1, self.args.log_every)
+        bar = tqdm(total=self.total_iters, initial=self.iteration, disable=not self.info.is_main,
+                   desc=f"train {self.cfg.name}", dynamic_ncols=True)
+        window = LogWindow()
+        running: dict[str, float] = {}
+        saved_at = -1
+        try:
+            while self.iteration < self.total_iters:
+                epoch, skip = divmod(self.iteration, self.iters_per_epoch)
+                iterator = iter(self._loader(epoch, skip))
+                while self.iteration < self.total_iters:
+                    seed_everything(self.args.seed, self.info.rank, self.iteration)
+                    t0 = time.perf_counter()
+                    batch = next(iterator, None)
+                    if batch is None:
+                        break
+                    t_data = time.perf_counter() - t0
+                    last = self.train_step(batch)
+                    window.add(last, time.perf_counter() - t0, t_data)
+                    for k in ("loss",) + tuple(f"{t}_sum" for t in self.cfg.head.tasks):
+                        if k in last:
+                            running[k] = last[k] if k not in running else 0.9 * running[k] + 0.1 * last[k]
+                    bar.set_postfix({k.replace("_sum", ""): f"{v:.3f}" for k, v in running.items()}
+                                    | {"lr": f"{self.scheduler.current_lr():.2e}"}, refresh=False)
+                    bar.update(1)
+                    if self.iteration % log_every == 0 or self.iteration == self.total_iters:
+                        records.append(self._log(window, epoch))
+                        window = LogWindow()
+                    if self.iteration % self.iters_per_epoch == 0:
+                        self.save(self.out / f"epoch_{self.iteration // self.iters_per_epoch}.pth")
+                        self.save(self.out / LATEST)
+                        saved_at = self.iteration
+                        self._barrier()
+            if saved_at != self.iteration:
+                self.save(self.out / LATEST)
+                self._barrier()
+        finally:
+            bar.close()
+        return {"iteration": self.iteration, "total_iters": self.total_iters, "last": last, "records": records,
+                "checkpoint": str(self.out / LATEST), "log": str(self.out / LOG_FILE)}
+
+
+def train(cfg: BEVerseConfig, args: argparse.Namespace, dataset: Dataset | None = None,
+          collate_fn: Callable[[list[Any]], Any] | None = None, model: BEVerse | None = None) -> dict[str, Any]:
+    """Run a training (see :class:`Trainer`); returns the summary of :meth:`Trainer.run`."""
+    return Trainer(cfg, args, dataset=dataset, collate_fn=collate_fn, model=model).run()
+
+
+def main(args: argparse.Namespace) -> int:
+    cfg = get_config(args.config)
+    try:
+        summary = train(cfg, args)
+    finally:
+        teardown_distributed()
+    if not launched_by_torchrun() or int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps({"iteration": summary["iteration"], "checkpoint": summary["checkpoint"],
+                          "log": summary["log"], **{k: round(v, 5) for k, v in summary["last"].items()}}))
+    return 0

@@ -1,0 +1,218 @@
+"""Training: losses and gradients of a step, exact resume, CBGS resampling, a 2-process torchrun run."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from train_fakes import FakeBEVDataset, fake_collate, toy_config  # noqa: E402
+
+from beverse.train import (GRAD_CLIP_NORM, ClassBalancedSampler, SkipFirst, Trainer, cbgs_indices,  # noqa: E402
+                           future_distribution_inputs, parse_args, train)
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE_DATA = REPO / "sample_data"
+
+
+def _args(out: Path, *extra: str) -> object:
+    return parse_args(["--config", "nano", "--dataroot", "unused", "--out", str(out), "--batch-size", "1",
+                       "--log-every", "1", "--threads", "1", *extra])
+
+
+def _expected_loss_keys(cfg) -> set[str]:
+    det = {f"3dod.task{g}.{k}" for g in range(len(cfg.head.det.tasks)) for k in ("loss_heatmap", "loss_bbox")}
+    motion = {f"motion.loss_motion_{k}" for k in ("seg", "centerness", "offset", "flow", "prob")}
+    return det | motion | {"map.loss_semantic_seg"}
+
+
+def test_two_steps_finite_losses_every_key_and_backbone_gradients(tmp_path):
+    cfg = toy_config()
+    trainer = Trainer(cfg, _args(tmp_path, "--max-iters", "2"), dataset=FakeBEVDataset(cfg, n=2),
+                      collate_fn=fake_collate)
+    lrs = []
+    for i in range(2):
+        values = trainer.train_step(fake_collate([trainer.dataset[i]]))
+        lrs.append(trainer.optimizer.param_groups[0]["lr"])
+        assert _expected_loss_keys(cfg) <= set(values)
+        assert all(math.isfinite(v) for v in values.values())
+        # the total is the sum of every task-weighted "loss" entry (the *_sum log entries are not added again)
+        total = sum(v for k, v in values.items() if "loss" in k and k != "loss")
+        assert values["loss"] == pytest.approx(total, rel=1e-5)
+        assert values["3dod_sum"] + values["map_sum"] + values["motion_sum"] == pytest.approx(total, rel=1e-5)
+        grads = [p.grad for p in trainer.module.img_backbone.parameters() if p.requires_grad]
+        assert grads and all(g is not None for g in grads)
+        assert sum(float(g.abs().sum()) for g in grads) > 0
+    assert trainer.iteration == 2
+    # the schedule was applied per iteration: 2 iterations -> up phase of int(0.8) = 0 iterations, so the first
+    # step already runs the cosine down from 10 x base
+    assert lrs[0] == pytest.approx(2e-3) and lrs[1] == pytest.approx(2e-4 * (1e-4 + 10) / 2, rel=1e-6)
+    # gradients are clipped to L2 norm 35 before the step
+    norm = torch.sqrt(sum((p.grad ** 2).sum() for p in trainer.module.parameters() if p.grad is not None))
+    assert float(norm) <= GRAD_CLIP_NORM * (1 + 1e-4)
+
+
+def test_future_distribution_inputs_channel_order():
+    b, t, h, w = 1, 5, 3, 4
+    aligned = {
+        "motion_segmentation": torch.full((b, t, h, w), 1),
+        "instance_centerness": torch.full((b, t, 1, h, w), 2.0),
+        "instance_offset": torch.stack([torch.full((b, t, h, w), 3.0), torch.full((b, t, h, w), 4.0)], 2),
+        "instance_flow": torch.stack([torch.full((b, t, h, w), 5.0), torch.full((b, t, h, w), 6.0)], 2),
+    }
+    for f in range(t):  # tag each frame
+        for k in aligned:
+            aligned[k][:, f] += 10 * f
+    x = future_distribution_inputs(aligned, n_future=4)
+    assert x.shape == (b, 24, h, w)
+    # frames t+1 .. t+4, each [seg, centerness, offset_row, offset_col, flow_row, flow_col]
+    expected = [10 * f + c for f in range(1, 5) for c in (1, 2, 3, 4, 5, 6)]
+    assert x[0, :, 0, 0].tolist() == expected
+
+
+def _checkpoint(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def _assert_same_optimizer_state(a: dict, b: dict) -> None:
+    assert a["param_groups"] == b["param_groups"]
+    assert a["state"].keys() == b["state"].keys()
+    for k in a["state"]:
+        for name, va in a["state"][k].items():
+            assert torch.equal(va, b["state"][k][name]), (k, name)
+
+
+def test_checkpoint_resume_continues_exactly(tmp_path):
+    cfg = toy_config()
+    ds = FakeBEVDataset(cfg, n=2)  # batch 1 -> 2 iterations per epoch
+    full = train(cfg, _args(tmp_path / "a", "--max-iters", "3"), dataset=ds, collate_fn=fake_collate)
+    assert full["iteration"] == 3
+    epoch_ckpt = tmp_path / "a" / "epoch_1.pth"
+    saved = _checkpoint(epoch_ckpt)
+    assert saved["iteration"] == 2 and saved["meta"]["epoch"] == 1
+
+    # resuming restores the iteration and an identical optimizer state
+    resumed = Trainer(cfg, _args(tmp_path / "b", "--max-iters", "3", "--resume", str(epoch_ckpt)), dataset=ds,
+                      collate_fn=fake_collate)
+    assert resumed.iteration == 2
+    _assert_same_optimizer_state(resumed.optimizer.state_dict(), saved["optimizer"])
+
+    # and continuing gives the same weights and optimizer state as the uninterrupted run
+    summary = resumed.run()
+    assert summary["iteration"] == 3
+    records = [json.loads(line) for line in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in records] == [3]
+    a, b = _checkpoint(tmp_path / "a" / "latest.pth"), _checkpoint(tmp_path / "b" / "latest.pth")
+    assert a["iteration"] == b["iteration"] == 3
+    assert a["state_dict"].keys() == b["state_dict"].keys()
+    for k in a["state_dict"]:
+        assert torch.allclose(a["state_dict"][k].float(), b["state_dict"][k].float(), atol=1e-6, rtol=1e-5), k
+    _assert_same_optimizer_state(a["optimizer"], b["optimizer"])
+
+    full_records = [json.loads(line) for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in full_records] == [1, 2, 3]
+    for r in full_records:
+        assert {"lr", "beta1", "loss", "sec_per_iter", "map.loss_semantic_seg"} <= set(r)
+    assert full_records[2]["loss"] == pytest.approx(records[0]["loss"], rel=1e-4)
+
+
+def test_cbgs_indices_balance_classes():
+    # class 0 in samples 0..3, class 1 only in sample 4, class 2 nowhere (skipped)
+    sample_classes = [[0], [0], [0], [0, 0], [1]]
+    idx = cbgs_indices(sample_classes, num_classes=3, rng=np.random.default_rng(0))
+    # duplicated = 5; r0 = (1/3) / (4/5) -> int(4 * 0.41667) = 1; r1 = (1/3) / (1/5) -> int(1.6667) = 1
+    assert len(idx) == 2 and idx[0] in (0, 1, 2, 3) and idx[1] == 4
+    two = cbgs_indices(sample_classes, num_classes=2, rng=np.random.default_rng(0))
+    # r0 = 0.5 / 0.8 -> int(2.5) = 2 draws from 0..3; r1 = 0.5 / 0.2 -> int(2.5) = 2 copies of sample 4
+    assert len(two) == 4 and set(two[:2]) <= {0, 1, 2, 3} and two[2:] == [4, 4]
+    # a sample with two classes is in both lists
+    both = cbgs_indices([[0, 1], [0]], num_classes=2, rng=np.random.default_rng(0))
+    assert both.count(0) >= 1
+    with pytest.raises(ValueError):
+        cbgs_indices([[], []], num_classes=2, rng=np.random.default_rng(0))
+
+
+def test_class_balanced_sampler_shards_and_reshuffles():
+    indices = [7, 7, 3, 5, 9]
+    shards = [ClassBalancedSampler(indices, seed=1, rank=r, world_size=2) for r in range(2)]
+    for s in shards:
+        s.set_epoch(0)
+    parts = [list(s) for s in shards]
+    assert [len(p) for p in parts] == [3, 3] and len(shards[0]) == 3
+    # 5 indices padded by wrapping to 6 = 3 per rank; together they cover the whole list
+    assert sorted(parts[0] + parts[1])[:5] in (sorted(indices), sorted(indices[:4] + [indices[0]]))
+    assert set(parts[0] + parts[1]) == {3, 5, 7, 9}
+    assert list(shards[0]) == parts[0]  # deterministic within an epoch
+    orders = set()
+    for epoch in range(6):
+        single = ClassBalancedSampler(indices, seed=1)
+        single.set_epoch(epoch)
+        order = list(single)
+        assert sorted(order) == sorted(indices)
+        orders.add(tuple(order))
+    assert len(orders) > 1
+    assert list(SkipFirst(single, 2)) == order[2:] and len(SkipFirst(single, 2)) == 3
+
+
+@pytest.mark.skipif(not (SAMPLE_DATA / "v1.0-mini").is_dir(), reason="no sample_data dataroot")
+def test_two_steps_on_sample_data_through_the_cli(tmp_path):
+    pytest.importorskip("beverse.data.dataset")
+    from beverse.cli import main as cli_main
+
+    rc = cli_main(["train", "--config", "nano", "--dataroot", str(SAMPLE_DATA), "--out", str(tmp_path),
+                   "--max-iters", "2", "--batch-size", "1", "--log-every", "1", "--threads", "1", "--cbgs"])
+    assert rc == 0
+    records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in records] == [1, 2]
+    assert all(math.isfinite(r["loss"]) for r in records)
+    assert (tmp_path / "latest.pth").is_file()
+
+
+DDP_SCRIPT = """
+import sys
+sys.path.insert(0, {tests!r})
+import torch
+import torch.distributed as dist
+from train_fakes import FakeBEVDataset, fake_collate, toy_config
+from beverse.train import parse_args, Trainer, teardown_distributed
+
+cfg = toy_config()
+args = parse_args(["--config", "nano", "--dataroot", "unused", "--out", {out!r}, "--max-iters", "2",
+                   "--batch-size", "1", "--log-every", "1", "--threads", "1"])
+trainer = Trainer(cfg, args, dataset=FakeBEVDataset(cfg, n=4), collate_fn=fake_collate)
+assert dist.is_initialized() and dist.get_world_size() == 2 and dist.get_backend() == "gloo"
+assert isinstance(trainer.model, torch.nn.parallel.DistributedDataParallel)
+summary = trainer.run()
+# the replicas stay identical: compare a backbone weight across ranks
+w = next(trainer.module.img_backbone.parameters()).detach().clone()
+gathered = [torch.zeros_like(w) for _ in range(2)]
+dist.all_gather(gathered, w)
+assert torch.allclose(gathered[0], gathered[1])
+with open({out!r} + f"/rank{{dist.get_rank()}}.done", "w") as fh:
+    fh.write(str(summary["iteration"]))
+teardown_distributed()
+"""
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_gloo(tmp_path):
+    script = tmp_path / "ddp_train.py"
+    out = tmp_path / "out"
+    script.write_text(textwrap.dedent(DDP_SCRIPT.format(tests=str(Path(__file__).parent), out=str(out))))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           str(script)], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert [(out / f"rank{r}.done").read_text() for r in range(2)] == ["2", "2"]
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in records] == [1, 2] and all(math.isfinite(r["loss"]) for r in records)
+    ckpt = torch.load(out / "latest.pth", map_location="cpu", weights_only=True)
+    assert ckpt["iteration"] == 2 and not any(k.startswith("module.") for k in ckpt["state_dict"])
