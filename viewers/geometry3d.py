@@ -1,0 +1,136 @@
+"""Small numpy geometry for drawing: box corners and edges, yaw quaternions, camera projection, BEV cell centres.
+
+Ego frame: x forward, y left, z up. Box yaw is the spec's clockwise convention: a box with yaw ``a`` has its
+``x_size`` edge along ``(cos a, -sin a)``, i.e. its heading in the usual counter-clockwise sense is ``-a``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from beverse.config import BEVGrid
+
+BOX_EDGES: np.ndarray = np.array([
+    [0, 1], [1, 2], [2, 3], [3, 0],  # bottom
+    [4, 5], [5, 6], [6, 7], [7, 4],  # top
+    [0, 4], [1, 5], [2, 6], [3, 7],  # vertical
+], dtype=np.int64)
+"""The 12 edges of the corner order of :func:`box_corners`."""
+
+
+def heading(yaw: np.ndarray) -> np.ndarray:
+    """Counter-clockwise heading angle (rad) of clockwise-convention yaws."""
+    return -np.asarray(yaw, dtype=np.float64)
+
+
+def rotation_z(angle: np.ndarray) -> np.ndarray:
+    """``[n]`` counter-clockwise angles -> ``[n, 3, 3]`` rotations acting on column vectors."""
+    a = np.asarray(angle, dtype=np.float64).reshape(-1)
+    c, s = np.cos(a), np.sin(a)
+    r = np.zeros((len(a), 3, 3))
+    r[:, 0, 0], r[:, 0, 1], r[:, 1, 0], r[:, 1, 1], r[:, 2, 2] = c, -s, s, c, 1.0
+    return r
+
+
+def box_corners(centers: np.ndarray, sizes: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Corners ``[n, 8, 3]`` of boxes with gravity centres ``[n, 3]``, sizes ``[n, 3]`` and clockwise yaw ``[n]``.
+
+    Order: bottom face (-x-y, +x-y, +x+y, -x+y in the box frame) then the top face in the same order.
+    """
+    unit = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
+                     [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=np.float64) * 0.5
+    local = unit[None] * np.asarray(sizes, np.float64).reshape(-1, 1, 3)
+    rot = rotation_z(heading(yaw))
+    return (local @ rot.transpose(0, 2, 1) + np.asarray(centers, np.float64).reshape(-1, 1, 3)).astype(np.float32)
+
+
+def box_edge_segments(centers: np.ndarray, sizes: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """All wireframe edges of ``n`` boxes as segments ``[n * 12, 2, 3]``."""
+    corners = box_corners(centers, sizes, yaw)
+    return corners[:, BOX_EDGES].reshape(-1, 2, 3)
+
+
+def yaw_quaternion_wxyz(yaw: np.ndarray) -> np.ndarray:
+    """``[n]`` clockwise yaws -> ``[n, 4]`` (w, x, y, z) rotations about +z (viser order)."""
+    h = heading(yaw).reshape(-1)
+    return np.stack([np.cos(h / 2), np.zeros_like(h), np.zeros_like(h), np.sin(h / 2)], -1).astype(np.float32)
+
+
+def yaw_quaternion_xyzw(yaw: np.ndarray) -> np.ndarray:
+    """``[n]`` clockwise yaws -> ``[n, 4]`` (x, y, z, w) rotations about +z (rerun order)."""
+    q = yaw_quaternion_wxyz(yaw)
+    return q[:, [1, 2, 3, 0]]
+
+
+def matrix_to_wxyz(rot: np.ndarray) -> np.ndarray:
+    """A ``[3, 3]`` rotation -> unit quaternion (w, x, y, z)."""
+    m = np.asarray(rot, dtype=np.float64)
+    tr = np.trace(m)
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = np.asarray(q)
+    return (q / np.linalg.norm(q)).astype(np.float32)
+
+
+def project_to_image(points_ego: np.ndarray, cam_to_ego: np.ndarray, intrinsic: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Project ego points ``[..., 3]`` into a camera: returns pixels ``[..., 2]`` (u, v) and camera depth ``[...]``
+    (z along the optical axis; <= 0 means behind the camera)."""
+    ego_to_cam = np.linalg.inv(cam_to_ego)
+    p = np.asarray(points_ego, dtype=np.float64)
+    cam = p @ ego_to_cam[:3, :3].T + ego_to_cam[:3, 3]
+    z = cam[..., 2]
+    uvw = cam @ np.asarray(intrinsic, np.float64).T
+    uv = uvw[..., :2] / np.where(np.abs(uvw[..., 2:3]) < 1e-6, 1e-6, uvw[..., 2:3])
+    return uv.astype(np.float32), z.astype(np.float32)
+
+
+def projected_box_segments(boxes_centers: np.ndarray, sizes: np.ndarray, yaw: np.ndarray, cam_to_ego: np.ndarray,
+                           intrinsic: np.ndarray, image_size: tuple[int, int], min_depth: float = 0.5
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """2D wireframe segments of boxes in one camera image.
+
+    Returns segments ``[k, 2, 2]`` (pixels) and the index of the box of each segment ``[k]``; edges with an end
+    behind ``min_depth`` and boxes fully outside the ``(H, W)`` image are dropped.
+    """
+    if len(boxes_centers) == 0:
+        return np.zeros((0, 2, 2), np.float32), np.zeros(0, np.int64)
+    corners = box_corners(boxes_centers, sizes, yaw)  # [n, 8, 3]
+    uv, z = project_to_image(corners, cam_to_ego, intrinsic)
+    h, w = image_size
+    segs, owner = [], []
+    for i in range(len(corners)):
+        inside = (uv[i, :, 0] >= 0) & (uv[i, :, 0] < w) & (uv[i, :, 1] >= 0) & (uv[i, :, 1] < h) & (z[i] > min_depth)
+        if not inside.any():
+            continue
+        for a, b in BOX_EDGES:
+            if z[i, a] > min_depth and z[i, b] > min_depth:
+                segs.append([uv[i, a], uv[i, b]])
+                owner.append(i)
+    if not segs:
+        return np.zeros((0, 2, 2), np.float32), np.zeros(0, np.int64)
+    return np.asarray(segs, np.float32), np.asarray(owner, np.int64)
+
+
+def cell_centers(grid: BEVGrid) -> tuple[np.ndarray, np.ndarray]:
+    """Metric cell centres of a grid: xs ``[W]``, ys ``[H]``."""
+    nx, ny, _ = grid.nx
+    xs = grid.xbound[0] + (np.arange(nx) + 0.5) * grid.xbound[2]
+    ys = grid.ybound[0] + (np.arange(ny) + 0.5) * grid.ybound[2]
+    return xs, ys
+
+
+def pixel_to_metric(rows: np.ndarray, cols: np.ndarray, grid: BEVGrid) -> np.ndarray:
+    """Fractional BEV (row, col) -> ego (x, y) ``[..., 2]`` (cell centres at integer indices)."""
+    x = grid.xbound[0] + (np.asarray(cols, np.float64) + 0.5) * grid.xbound[2]
+    y = grid.ybound[0] + (np.asarray(rows, np.float64) + 0.5) * grid.ybound[2]
+    return np.stack([x, y], -1)
