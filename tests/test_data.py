@@ -17,18 +17,17 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from shapely.geometry import LineString
 
 from beverse.config import CAMERA_NAMES, MAP_GRID, MOTION_GRID, BEVGrid, get_config
-from beverse.data.augmentation import (BevAug, ImageAug, apply_image_aug, augment_boxes, augment_extrinsics,
+from beverse.data.augmentation import (ImageAug, apply_image_aug, augment_boxes, augment_extrinsics,
                                        augment_points, bev_aug_matrix, box_bottom_corners, image_aug_matrices,
-                                       sample_bev_aug, sample_image_aug, eval_image_aug)
+                                       eval_image_aug, sample_bev_aug, sample_image_aug)
 from beverse.data.dataset import BEVerseDataset, collate
 from beverse.data.labels import (align_motion_labels, drawn_width, map_line_thickness, motion_labels,
                                  rasterize_map)
 from beverse.data.map_vectors import MapExpansion, MapVector, extract_map_vectors, sample_line
 from beverse.data.nuscenes import DataError, NuScenesTables, matrix_to_quaternion, quaternion_to_matrix
-
-from shapely.geometry import LineString
 
 VERSION = "v1.0-mini"
 LOCATION = "boston-seaport"

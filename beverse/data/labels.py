@@ -33,7 +33,7 @@ from shapely.geometry import LineString, box
 
 from beverse.config import BEVGrid, CLASS_NAMES
 from beverse.data.augmentation import box_bottom_corners
-from beverse.data.map_vectors import MapVector, _line_parts
+from beverse.data.map_vectors import MapVector, line_parts
 from beverse.geometry import invert_rigid, pose_vec_to_mat, warp_bev
 
 __all__ = [
@@ -100,7 +100,7 @@ def _draw_class(lines: list[LineString], grid: BEVGrid, thickness: int, start_id
     idx = 1 if start_idx is None else start_idx
     for line in lines:
         clipped = line.intersection(rect)
-        for part in _line_parts(clipped):
+        for part in line_parts(clipped):
             xy = np.asarray(part.coords)[:, :2]
             pix = np.stack([(xy[:, 0] - x0) * sx, (xy[:, 1] - y0) * sy], -1).astype(np.int32)
             if len(pix) < 2:

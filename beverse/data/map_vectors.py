@@ -32,7 +32,7 @@ from shapely.geometry import (GeometryCollection, LinearRing, LineString, MultiL
                               box)
 from shapely.geometry.base import BaseGeometry
 
-from beverse.data.nuscenes import DataError, _load_json
+from beverse.data.nuscenes import DataError, load_json
 
 __all__ = [
     "MAP_LABELS",
@@ -42,6 +42,7 @@ __all__ = [
     "MapStore",
     "patch_polygon",
     "sample_line",
+    "line_parts",
     "extract_map_vectors",
 ]
 
@@ -75,7 +76,7 @@ class MapExpansion:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        data = _load_json(self.path)
+        data = load_json(self.path)
         if not isinstance(data, dict):
             raise DataError(f"corrupt map file {self.path}: expected a JSON object")
         missing = [k for k in REQUIRED_MAP_KEYS if k not in data]
@@ -158,14 +159,14 @@ def _to_local(geom: BaseGeometry, patch_box: tuple[float, float, float, float], 
     return affinity.affine_transform(geom, [1.0, 0.0, 0.0, 1.0, -x, -y])
 
 
-def _line_parts(geom: BaseGeometry) -> list[LineString]:
+def line_parts(geom: BaseGeometry) -> list[LineString]:
     """The non-empty LineStrings of a (multi-)line or collection (points of a clipped line are dropped)."""
     if geom.is_empty:
         return []
     if isinstance(geom, LineString):  # LinearRing included
         return [LineString(geom.coords)]
     if isinstance(geom, (MultiLineString, GeometryCollection)):
-        return [p for g in geom.geoms for p in _line_parts(g)]
+        return [p for g in geom.geoms for p in line_parts(g)]
     return []
 
 
@@ -280,7 +281,7 @@ def extract_map_vectors(m: MapExpansion, ego_translation: np.ndarray, ego_yaw: f
     vectors: list[MapVector] = []
     for label, geoms in groups:
         for g in geoms:
-            for part in _line_parts(g):
+            for part in line_parts(g):
                 pts = sample_line(part)
                 vectors.append(MapVector(np.concatenate([pts, np.zeros((len(pts), 1))], 1), label))
     return vectors

@@ -46,6 +46,8 @@ __all__ = [
     "quaternion_yaw",
     "pose_matrix",
     "category_to_label",
+    "load_json",
+    "depth_path_for",
 ]
 
 TABLE_NAMES: tuple[str, ...] = (
@@ -182,7 +184,7 @@ def pose_matrix(translation: Sequence[float], rotation: Sequence[float]) -> np.n
 # Tables
 # ----------------------------------------------------------------------------------------------------------------
 
-def _load_json(path: Path) -> Any:
+def load_json(path: Path) -> Any:
     if not path.is_file():
         raise DataError(f"missing file: {path}")
     try:
@@ -221,7 +223,7 @@ class NuScenesTables:
 
     def _load_table(self, name: str) -> None:
         path = self.table_path(name)
-        records = _load_json(path)
+        records = load_json(path)
         if not isinstance(records, list):
             raise DataError(f"corrupt table {path}: expected a JSON list of records")
         required = _REQUIRED_FIELDS[name]
@@ -353,7 +355,7 @@ class NuScenesTables:
         out: dict[str, tuple[str, ...]] = dict(MINI_SPLITS)
         path = self.table_root / SPLITS_FILE
         if path.exists():
-            data = _load_json(path)
+            data = load_json(path)
             if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
                 raise DataError(f"corrupt splits file {path}: expected {{split name: [scene names]}}")
             out.update({k: tuple(v) for k, v in data.items()})
