@@ -6,9 +6,10 @@ aligned to the present frame (:func:`beverse.data.labels.align_motion_labels`) b
 future distribution, optional CBGS class-balanced resampling, optional ImageNet backbone initialisation.
 
 Checkpoints (``OUT/latest.pth`` and ``OUT/epoch_<k>.pth``, written atomically) carry the model, optimizer, schedule
-position and iteration; ``--resume`` continues at that iteration. Every iteration re-seeds the random generators
-from (seed, rank, iteration), so with ``--workers 0`` a resumed run repeats exactly what an uninterrupted run does
-(with workers the data augmentation of a resumed epoch may differ). ``OUT/log.jsonl`` receives one JSON line per
+position and iteration; ``--resume`` continues at that iteration with the same sample order (the sampler is a
+function of seed and epoch; a resumed epoch skips the batches already seen). Every iteration re-seeds torch /
+numpy / random from (seed, rank, iteration), so the model's own randomness (the training latent sample) repeats
+exactly; the dataset's augmentation generator is its own stream (seeded by seed and rank) and restarts on resume. ``OUT/log.jsonl`` receives one JSON line per
 log step (window means of every loss), ``OUT/config.json`` the configuration.
 
 Distributed: launched by ``torchrun`` (``RANK`` / ``WORLD_SIZE`` in the environment) it uses torch.distributed
@@ -58,7 +59,7 @@ LOG_FILE = "log.jsonl"
 CONFIG_FILE = "config.json"
 
 # Batch keys read here (produced by beverse.data.dataset.collate).
-GT_BOXES, GT_LABELS, SEMANTIC_INDICES = "gt_bboxes_3d", "gt_labels_3d", "semantic_indices"
+GT_BOXES, GT_LABELS, SEMANTIC_INDICES = "gt_boxes", "gt_labels", "semantic_indices"
 FUTURE_EGOMOTIONS, IMG_IS_VALID, AUG_TRANSFORM = "future_egomotions", "img_is_valid", "aug_transform"
 MOTION_SEGMENTATION, MOTION_INSTANCE = "motion_segmentation", "motion_instance"
 INSTANCE_CENTERNESS, INSTANCE_OFFSET, INSTANCE_FLOW = "instance_centerness", "instance_offset", "instance_flow"
@@ -245,11 +246,23 @@ class SkipFirst(Sampler[int]):
 
 
 def dataset_sample_classes(dataset: Any) -> list[list[int]]:
-    """Per sample the class ids of its valid GT boxes, from ``dataset.get_cat_ids(idx)`` (mmdet3d name)."""
+    """Per sample the class ids of its valid GT boxes (mmdet3d ``get_cat_ids`` with ``use_valid_flag``).
+
+    Uses ``dataset.get_cat_ids(idx)`` when the dataset has it, else the info of :class:`BEVerseDataset`
+    (``info(idx).gt_labels`` where ``valid_flag``; labels -1 = not a detection class are dropped).
+    """
     getter = getattr(dataset, "get_cat_ids", None)
-    if getter is None:
-        raise TypeError(f"--cbgs needs a dataset with get_cat_ids(idx); {type(dataset).__name__} has none")
-    return [list(getter(i)) for i in range(len(dataset))]
+    if getter is not None:
+        return [list(getter(i)) for i in range(len(dataset))]
+    if not hasattr(dataset, "info"):
+        raise TypeError(f"--cbgs needs per-sample classes: {type(dataset).__name__} has neither get_cat_ids(idx) "
+                        f"nor info(idx)")
+    out = []
+    for i in range(len(dataset)):
+        info = dataset.info(i)
+        labels = np.asarray(info.gt_labels)[np.asarray(info.valid_flag, dtype=bool)]
+        out.append(sorted({int(c) for c in labels if c >= 0}))
+    return out
 
 
 def build_sampler(dataset: Any, cbgs: bool, seed: int, info: DistInfo) -> Sampler[int]:
@@ -390,9 +403,14 @@ def _default_collate() -> Callable[[list[Any]], Any]:
     return collate
 
 
-def build_train_dataset(cfg: BEVerseConfig, args: argparse.Namespace) -> Dataset:
+def build_train_dataset(cfg: BEVerseConfig, args: argparse.Namespace, rank: int = 0) -> Dataset:
+    """The augmented training set of ``args`` (version defaults to the dataroot's only ``v1.0-*`` folder);
+    augmentation seeded by (seed, rank)."""
     from beverse.data.dataset import BEVerseDataset
-    return BEVerseDataset(args.dataroot, args.version, cfg, args.split, train=True)
+    from beverse.evaluate import resolve_version
+
+    version = resolve_version(args.dataroot, args.version)
+    return BEVerseDataset(args.dataroot, version, cfg, args.split, train=True, seed=args.seed * 1000 + rank)
 
 
 class Trainer:
@@ -409,7 +427,7 @@ class Trainer:
             torch.set_num_threads(args.threads)
         seed_everything(args.seed, self.info.rank)
         self.out = Path(args.out)
-        self.dataset = dataset if dataset is not None else build_train_dataset(cfg, args)
+        self.dataset = dataset if dataset is not None else build_train_dataset(cfg, args, self.info.rank)
         self.collate_fn = collate_fn or _default_collate()
         self.batch_size = args.batch_size or PAPER_BATCH_SIZE.get(cfg.name, DEFAULT_BATCH_SIZE)
         self.sampler = build_sampler(self.dataset, args.cbgs, args.seed, self.info)

@@ -1,5 +1,5 @@
 """Test helpers for training / evaluation: a toy model config and a small deterministic fake dataset that yields
-samples in the layout of ``beverse.data.dataset`` (the labels come from the real label code)."""
+items in the layout of ``beverse.data.dataset.BEVerseDataset`` (the motion labels come from the real label code)."""
 from __future__ import annotations
 
 import dataclasses as dc
@@ -10,14 +10,15 @@ import torch
 from torch.utils.data import Dataset
 
 from beverse.config import CAMERA_NAMES, DET_GRID, BEVerseConfig, ResNetConfig, get_config
+from beverse.data.dataset import collate
 from beverse.data.labels import motion_labels
 
 CAR, PEDESTRIAN, BARRIER = 0, 8, 5
 
 
-def toy_config(name: str = "nano") -> BEVerseConfig:
+def toy_config(name: str = "nano", motion_step: float = 4.0) -> BEVerseConfig:
     """``nano`` shrunk for 2 CPU cores: 64x160 images, narrow ResNet-18, 1.6 m BEV cells (64x64),
-    15 depth bins, map grid 1.2 m (50x25), motion grid 4 m (25x25)."""
+    15 depth bins, map grid 1.2 m (50x25), motion grid ``motion_step`` m (4 m: 25x25)."""
     cfg = get_config(name)
     grid = DET_GRID.with_resolution(1.6)
     head = cfg.head
@@ -31,7 +32,7 @@ def toy_config(name: str = "nano") -> BEVerseConfig:
             task_encoder=dc.replace(head.task_encoder, stage_channels=(16, 32, 64), out_channels=16),
             det=dc.replace(head.det, grid=grid, out_size_factor=16, share_conv_channels=16, head_conv=8),
             map=dc.replace(head.map, grid=head.map.grid.with_resolution(1.2)),
-            motion=dc.replace(head.motion, grid=head.motion.grid.with_resolution(4.0), latent_dim=4),
+            motion=dc.replace(head.motion, grid=head.motion.grid.with_resolution(motion_step), latent_dim=4),
         ),
     )
 
@@ -62,11 +63,12 @@ class FakeBEVDataset(Dataset):
         rng = np.random.default_rng(self.seed * 1000 + idx)
         n_cars = 2 + idx % 2
         xy = rng.uniform(-30, 30, size=(n_cars + 2, 2))
+        xy[0] = rng.uniform(-8, 8, size=2)  # one vehicle near the ego (inside the central 30 m square)
         boxes = np.zeros((n_cars + 2, 9))
         boxes[:, :2] = xy
         boxes[:, 0] += frame * 1.0
         boxes[:, 2] = -1.5
-        boxes[:n_cars, 3:6] = (4.5, 1.9, 1.6)
+        boxes[:n_cars, 3:6] = (6.0, 3.0, 1.8)  # van-sized: visible on coarse motion grids
         boxes[n_cars, 3:6] = (0.7, 0.7, 1.8)
         boxes[n_cars + 1, 3:6] = (0.5, 2.0, 1.0)
         boxes[:, 6] = rng.uniform(-math.pi, math.pi, size=n_cars + 2)
@@ -108,10 +110,11 @@ class FakeBEVDataset(Dataset):
             "img_is_valid": valid,
             "has_invalid_frame": bool((~valid).any()),
             "aug_transform": torch.eye(4),
-            "gt_bboxes_3d": torch.from_numpy(frames[0]["boxes"]).float(),
-            "gt_labels_3d": torch.from_numpy(frames[0]["labels"]).long(),
+            "gt_boxes": torch.from_numpy(frames[0]["boxes"]).float(),
+            "gt_labels": torch.from_numpy(frames[0]["labels"]).long(),
             "semantic_indices": torch.randint(0, 4, cfg.head.map.grid.shape, generator=g),
-            "sample_token": f"fake-{idx}",
+            "meta": {"sample_token": f"fake-{idx}", "lidar2ego_rotation": np.eye(3),
+                     "lidar2ego_translation": np.array([0.9, 0.0, 1.8]), "ego2global": np.eye(4)},
         }
         if cfg.head.motion is not None:
             sample.update(motion_labels(frames if cfg.n_future > 0 else frames[:1], egomotion, None,
@@ -119,18 +122,6 @@ class FakeBEVDataset(Dataset):
         return sample
 
 
-LIST_KEYS = ("gt_bboxes_3d", "gt_labels_3d", "sample_token")
-
-
 def fake_collate(samples: list[dict]) -> dict:
-    """Stack tensors, keep boxes / labels / tokens as per-sample lists."""
-    out = {}
-    for key in samples[0]:
-        values = [s[key] for s in samples]
-        if key in LIST_KEYS:
-            out[key] = values
-        elif isinstance(values[0], torch.Tensor):
-            out[key] = torch.stack(values)
-        else:
-            out[key] = torch.tensor(values)
-    return out
+    """The dataset's own collate (stacked tensors; boxes, labels and meta as per-sample lists)."""
+    return collate(samples)

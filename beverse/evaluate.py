@@ -1,0 +1,310 @@
+"""``beverse eval``: inference over a dataset and the three metrics of spec 9.
+
+* detection: decoded boxes (``beverse.postprocess.detection``) formatted as a nuScenes submission
+  (``OUT/results_nusc.json``) and scored by the official devkit ``DetectionEval`` (``beverse.metrics.detection``);
+  reported as the devkit does (0..1). Without the devkit (or without a nuScenes dataroot behind the dataset) the
+  det metrics are null and the reason is printed.
+* semantic map: IoU of divider / ped_crossing / boundary and their mean, in percent;
+* motion: vehicle IoU and VPQ on the central 30 m square ("short") and the whole grid ("long"), in percent, on the
+  samples whose frames are all valid, against the present-aligned (un-augmented) labels.
+
+``OUT/metrics.json`` = ``{"det": {mAP, NDS, mATE, mASE, mAOE, mAVE, mAAE}, "map": {divider, ped_crossing,
+boundary, mIoU}, "motion": {iou_short, iou_long, vpq_short, vpq_long}}``, printed as a table too.
+
+The devkit evaluates whole scenes (it checks that the predictions cover exactly the samples of its split), so the
+detection metrics are computed on a custom split made of the scenes whose samples were all evaluated, through a
+temporary view of the dataroot (symbolic links plus a ``splits.json``); the dataroot itself is not modified.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.utils.data import DataLoader, Dataset, Subset
+from tqdm import tqdm
+
+from beverse.checkpoint import load_checkpoint
+from beverse.config import BEVerseConfig, get_config
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEMO_CHECKPOINT = REPO_ROOT / "sample_data" / "checkpoints" / "nano.pth"
+"""Default ``--checkpoint`` of the ``nano`` preset."""
+DEMO_CONFIG = "nano"
+VERSION_PREFIX = "v1.0-"
+
+RESULTS_FILE = "results_nusc.json"
+METRICS_FILE = "metrics.json"
+DET_EVAL_DIR = "det_eval"
+EVAL_SPLIT_NAME = "beverse_eval"
+"""Name of the custom devkit split written into the temporary dataroot view."""
+
+DET_KEYS: tuple[str, ...] = ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE")
+MAP_KEYS: tuple[str, ...] = ("divider", "ped_crossing", "boundary", "mIoU")
+MOTION_KEYS: tuple[str, ...] = ("iou_short", "iou_long", "vpq_short", "vpq_long")
+_TP_ERRORS: dict[str, str] = {"mATE": "trans_err", "mASE": "scale_err", "mAOE": "orient_err", "mAVE": "vel_err",
+                              "mAAE": "attr_err"}
+
+# batch keys (beverse.data.dataset.collate)
+META, SEMANTIC_INDICES, HAS_INVALID_FRAME = "meta", "semantic_indices", "has_invalid_frame"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="preset name (beverse.config.PRESETS)")
+    parser.add_argument("--checkpoint", default=None,
+                        help=f"model weights (default for {DEMO_CONFIG!r}: {DEMO_CHECKPOINT})")
+    parser.add_argument("--dataroot", required=True, help="nuScenes-schema dataroot")
+    parser.add_argument("--version", default=None, help="table folder (default: the only v1.0-* in the dataroot)")
+    parser.add_argument("--split", default=None, help="scene split (default: all scenes)")
+    parser.add_argument("--out", required=True, help="output folder (results_nusc.json, metrics.json)")
+    parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N samples")
+    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def resolve_version(dataroot: str | Path, version: str | None = None) -> str:
+    """``version`` if given, else the single ``v1.0-*`` folder of ``dataroot`` (error when none or several)."""
+    if version:
+        return version
+    root = Path(dataroot)
+    if not root.is_dir():
+        raise FileNotFoundError(f"dataroot not found: {root}")
+    found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith(VERSION_PREFIX))
+    if len(found) != 1:
+        what = "no" if not found else f"{len(found)} ({', '.join(found)})"
+        raise ValueError(f"{root} has {what} {VERSION_PREFIX}* table folders; pass --version")
+    return found[0]
+
+
+def default_checkpoint(config_name: str) -> Path:
+    """The demo checkpoint for the demo preset; other presets need ``--checkpoint``."""
+    if config_name != DEMO_CONFIG:
+        raise ValueError(f"--checkpoint is required for config {config_name!r} "
+                         f"(only {DEMO_CONFIG!r} has a default, {DEMO_CHECKPOINT})")
+    return DEMO_CHECKPOINT
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Accumulation
+# ---------------------------------------------------------------------------------------------------------------
+def _lidar2ego_matrix(meta: Mapping[str, Any]) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = np.asarray(meta["lidar2ego_rotation"], dtype=np.float64)
+    m[:3, 3] = np.asarray(meta["lidar2ego_translation"], dtype=np.float64)
+    return m
+
+
+@dataclass
+class EvalAccumulator:
+    """Detections per sample token, map IoU and motion metrics over the evaluated batches."""
+
+    cfg: BEVerseConfig
+    results: dict[str, list[dict]] = field(default_factory=dict)
+    motion_samples: int = 0
+    map_samples: int = 0
+
+    def __post_init__(self) -> None:
+        from beverse.metrics.map_iou import MapIoU
+        from beverse.metrics.motion import MotionMetrics
+
+        head = self.cfg.head
+        self.map_iou = MapIoU(head.map.num_classes) if head.map is not None else None
+        self.motion = MotionMetrics(head.motion.grid) if head.motion is not None else None
+
+    def add_detections(self, preds: Sequence[Mapping[str, torch.Tensor]], metas: Sequence[Mapping[str, Any]]) -> None:
+        from beverse.postprocess.detection import decode_detections, ego_to_lidar, to_nuscenes_results
+
+        for det, meta in zip(decode_detections(preds, self.cfg.head.det), metas):
+            l2e = _lidar2ego_matrix(meta)
+            boxes = ego_to_lidar(det.boxes.cpu(), torch.from_numpy(l2e[:3, :3]).float(),
+                                 torch.from_numpy(l2e[:3, 3]).float())
+            self.results[meta["sample_token"]] = to_nuscenes_results(
+                boxes, det.scores.cpu(), det.labels.cpu(), meta["sample_token"], l2e,
+                np.asarray(meta["ego2global"], dtype=np.float64))
+
+    def add_map(self, logits: torch.Tensor, gt: torch.Tensor) -> None:
+        from beverse.postprocess.semantic_map import semantic_indices
+
+        assert self.map_iou is not None
+        self.map_iou.update(semantic_indices(logits).cpu(), gt.cpu())
+        self.map_samples += gt.shape[0]
+
+    def add_motion(self, preds: Mapping[str, torch.Tensor], batch: Mapping[str, Any]) -> None:
+        from beverse.postprocess.motion import motion_postprocess
+        from beverse.train import MOTION_INSTANCE, MOTION_SEGMENTATION, aligned_motion_labels
+
+        assert self.motion is not None
+        valid = ~torch.as_tensor(batch[HAS_INVALID_FRAME]).bool().cpu()
+        if not bool(valid.any()):
+            return
+        gt = aligned_motion_labels(batch, self.cfg, augmented=False)
+        seg, inst = motion_postprocess({k: v.cpu() for k, v in preds.items()})
+        self.motion.update(seg, gt[MOTION_SEGMENTATION], inst, gt[MOTION_INSTANCE], sample_valid=valid)
+        self.motion_samples += int(valid.sum())
+
+    def map_metrics(self) -> dict[str, float | None]:
+        if self.map_iou is None or self.map_samples == 0:
+            return dict.fromkeys(MAP_KEYS)
+        out = self.map_iou.compute()
+        iou = out["iou"]
+        return {"divider": iou[1], "ped_crossing": iou[2], "boundary": iou[3], "mIoU": out["miou"]}
+
+    def motion_metrics(self) -> dict[str, float | None]:
+        if self.motion is None or self.motion_samples == 0:
+            return dict.fromkeys(MOTION_KEYS)
+        by_range = self.motion.compute()
+        short, long = list(self.motion.ranges)  # central crop first, then the whole grid
+        return {"iou_short": by_range[short]["iou"], "iou_long": by_range[long]["iou"],
+                "vpq_short": by_range[short]["vpq"], "vpq_long": by_range[long]["vpq"]}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Detection through the devkit
+# ---------------------------------------------------------------------------------------------------------------
+def complete_scenes(dataset: Any, sample_tokens: set[str]) -> list[str]:
+    """Names of the dataset's scenes whose samples are all in ``sample_tokens``."""
+    return [name for _, name, tokens in dataset.scenes if tokens and set(tokens) <= sample_tokens]
+
+
+def _make_view(dataroot: Path, version: str, scene_names: list[str], view: Path) -> None:
+    """A dataroot view under ``view``: links to every entry of ``dataroot`` and of its table folder, plus a
+    ``splits.json`` holding :data:`EVAL_SPLIT_NAME` (merged with the dataroot's own custom splits)."""
+    for entry in dataroot.iterdir():
+        if entry.name != version:
+            (view / entry.name).symlink_to(entry.resolve())
+    tables = view / version
+    tables.mkdir()
+    splits: dict[str, list[str]] = {}
+    for entry in (dataroot / version).iterdir():
+        if entry.name == "splits.json":
+            splits.update(json.loads(entry.read_text()))
+        else:
+            (tables / entry.name).symlink_to(entry.resolve())
+    splits[EVAL_SPLIT_NAME] = scene_names
+    (tables / "splits.json").write_text(json.dumps(splits))
+
+
+def detection_metrics(result_path: Path, dataset: Any, evaluated: set[str], out_dir: Path
+                      ) -> tuple[dict[str, float | None], str | None]:
+    """Devkit detection metrics on the completely evaluated scenes; (null metrics, reason) when impossible."""
+    from beverse.metrics.detection import evaluate_nuscenes_detection
+
+    dataroot, version = getattr(dataset, "dataroot", None), getattr(dataset, "version", None)
+    if dataroot is None or version is None or not hasattr(dataset, "scenes"):
+        return dict.fromkeys(DET_KEYS), "the dataset has no nuScenes dataroot behind it"
+    scenes = complete_scenes(dataset, evaluated)
+    if not scenes:
+        return dict.fromkeys(DET_KEYS), ("the nuScenes devkit evaluates whole scenes and no scene was evaluated "
+                                         "completely (raise --limit)")
+    with tempfile.TemporaryDirectory(prefix="beverse-det-view-") as tmp:
+        view = Path(tmp)
+        _make_view(Path(dataroot), version, scenes, view)
+        try:
+            summary = evaluate_nuscenes_detection(result_path, view, out_dir / DET_EVAL_DIR, version=version,
+                                                  eval_set=EVAL_SPLIT_NAME)
+        except ImportError as exc:
+            return dict.fromkeys(DET_KEYS), str(exc)
+        except (AssertionError, ValueError, KeyError) as exc:
+            return dict.fromkeys(DET_KEYS), f"the nuScenes devkit failed: {type(exc).__name__}: {exc}"
+    tp = summary.get("tp_errors", {})
+    out: dict[str, float | None] = {"mAP": float(summary["mean_ap"]), "NDS": float(summary["nd_score"])}
+    out.update({k: _finite_or_none(tp.get(v)) for k, v in _TP_ERRORS.items()})
+    return out, None
+
+
+def _finite_or_none(value: Any) -> float | None:
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The evaluation
+# ---------------------------------------------------------------------------------------------------------------
+def _default_collate() -> Callable[[list[Any]], Any]:
+    from beverse.data.dataset import collate
+    return collate
+
+
+def evaluate(cfg: BEVerseConfig, model: nn.Module, dataset: Dataset, out_dir: str | Path, *,
+             collate_fn: Callable[[list[Any]], Any] | None = None, batch_size: int = 1, workers: int = 0,
+             limit: int | None = None, verbose: bool = True) -> dict[str, dict[str, float | None]]:
+    """Run ``model`` over ``dataset`` (first ``limit`` samples), write ``results_nusc.json`` and ``metrics.json``
+    into ``out_dir`` and return the metrics dict (see the module docstring)."""
+    from beverse.metrics.detection import write_submission
+    from beverse.train import to_device
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data = Subset(dataset, range(min(limit, len(dataset)))) if limit is not None else dataset
+    loader = DataLoader(data, batch_size=batch_size, shuffle=False, num_workers=workers,
+                        collate_fn=collate_fn or _default_collate())
+    device = next(model.parameters()).device
+    acc = EvalAccumulator(cfg)
+    head = cfg.head
+    model.eval()
+    with torch.no_grad():
+        for batch in tqdm(loader, desc=f"eval {cfg.name}", disable=not verbose, dynamic_ncols=True):
+            outputs = model(to_device(batch, device)).outputs
+            if head.det is not None:
+                acc.add_detections(outputs["3dod"], batch[META])
+            if head.map is not None:
+                acc.add_map(outputs["map"], batch[SEMANTIC_INDICES])
+            if head.motion is not None:
+                acc.add_motion(outputs["motion"], batch)
+
+    result_path = write_submission(acc.results, out / RESULTS_FILE)
+    if head.det is None:
+        det, reason = dict.fromkeys(DET_KEYS), "the config has no detection head"
+    else:
+        det, reason = detection_metrics(result_path, dataset, set(acc.results), out)
+    metrics = {"det": det, "map": acc.map_metrics(), "motion": acc.motion_metrics()}
+    (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2))
+    if verbose:
+        if reason:
+            print(f"detection metrics unavailable: {reason}", file=sys.stderr)
+        print(format_metrics(metrics))
+    return metrics
+
+
+def format_metrics(metrics: Mapping[str, Mapping[str, float | None]]) -> str:
+    """The metrics dict as a plain-text table (det 0..1, map / motion in percent; '-' for null)."""
+    units = {"det": "", "map": " (%)", "motion": " (%)"}
+    rows = [(f"{task}{units.get(task, '')}", name, "-" if v is None else f"{v:.4f}" if task == "det" else f"{v:.2f}")
+            for task, values in metrics.items() for name, v in values.items()]
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    lines = [f"{'task':<{w0}}  {'metric':<{w1}}  value", f"{'-' * w0}  {'-' * w1}  -----"]
+    lines += [f"{a:<{w0}}  {b:<{w1}}  {c}" for a, b, c in rows]
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    from beverse.data.dataset import BEVerseDataset
+    from beverse.model.beverse import BEVerse
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = get_config(args.config)
+    checkpoint = Path(args.checkpoint) if args.checkpoint else default_checkpoint(args.config)
+    version = resolve_version(args.dataroot, args.version)
+    model = BEVerse(cfg)
+    report = load_checkpoint(model, checkpoint, strict=True)
+    print(f"loaded {report.loaded} tensors from {checkpoint}", file=sys.stderr)
+    model.to(torch.device("cuda" if torch.cuda.is_available() else "cpu"))
+    dataset = BEVerseDataset(args.dataroot, version, cfg, args.split, train=False)
+    evaluate(cfg, model, dataset, args.out, batch_size=args.batch_size, workers=args.workers, limit=args.limit)
+    return 0
