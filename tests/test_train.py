@@ -216,3 +216,20 @@ def test_torchrun_two_processes_gloo(tmp_path):
     assert [r["iteration"] for r in records] == [1, 2] and all(math.isfinite(r["loss"]) for r in records)
     ckpt = torch.load(out / "latest.pth", map_location="cpu", weights_only=True)
     assert ckpt["iteration"] == 2 and not any(k.startswith("module.") for k in ckpt["state_dict"])
+
+
+def test_imagenet_backbone_init_is_non_strict_and_loads_matching_weights(tmp_path):
+    cfg = toy_config()
+    from beverse.model.beverse import BEVerse
+
+    source = BEVerse(cfg).img_backbone.state_dict()
+    imagenet = {k: torch.full_like(v, 0.5) if v.is_floating_point() else v for k, v in source.items()}
+    imagenet["fc.weight"] = torch.zeros(1000, 8)  # torchvision classifier: dropped
+    path = tmp_path / "imagenet.pth"
+    torch.save(imagenet, path)
+    trainer = Trainer(cfg, _args(tmp_path / "out", "--max-iters", "1", "--swin-imagenet", str(path)),
+                      dataset=FakeBEVDataset(cfg, n=1), collate_fn=fake_collate)
+    loaded = trainer.module.img_backbone.state_dict()
+    assert all(torch.equal(loaded[k], imagenet[k]) for k in source)
+    # the rest of the model keeps its own initialisation
+    assert not all(bool((p == 0.5).all()) for p in trainer.module.img_neck.parameters())
