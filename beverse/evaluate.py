@@ -18,6 +18,7 @@ temporary view of the dataroot (symbolic links plus a ``splits.json``); the data
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -44,6 +45,8 @@ VERSION_PREFIX = "v1.0-"
 RESULTS_FILE = "results_nusc.json"
 METRICS_FILE = "metrics.json"
 DET_EVAL_DIR = "det_eval"
+DEVKIT_LOG = "devkit.log"
+"""What the devkit prints (its per-class table) goes to ``OUT/det_eval/devkit.log``."""
 EVAL_SPLIT_NAME = "beverse_eval"
 """Name of the custom devkit split written into the temporary dataroot view."""
 
@@ -154,6 +157,19 @@ class EvalAccumulator:
         self.motion.update(seg, gt[MOTION_SEGMENTATION], inst, gt[MOTION_INSTANCE], sample_valid=valid)
         self.motion_samples += int(valid.sum())
 
+    def null_reasons(self) -> dict[str, str]:
+        """Why the map / motion metrics are null (task absent, or nothing evaluated)."""
+        out = {}
+        if self.map_iou is None:
+            out["map"] = "the config has no map head"
+        elif self.map_samples == 0:
+            out["map"] = "no sample was evaluated"
+        if self.motion is None:
+            out["motion"] = "the config has no motion head"
+        elif self.motion_samples == 0:
+            out["motion"] = "no evaluated sample has all its past and future frames valid"
+        return out
+
     def map_metrics(self) -> dict[str, float | None]:
         if self.map_iou is None or self.map_samples == 0:
             return dict.fromkeys(MAP_KEYS)
@@ -208,11 +224,14 @@ def detection_metrics(result_path: Path, dataset: Any, evaluated: set[str], out_
     if not scenes:
         return dict.fromkeys(DET_KEYS), ("the nuScenes devkit evaluates whole scenes and no scene was evaluated "
                                          "completely (raise --limit)")
-    with tempfile.TemporaryDirectory(prefix="beverse-det-view-") as tmp:
+    log_dir = out_dir / DET_EVAL_DIR
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="beverse-det-view-") as tmp, \
+            open(log_dir / DEVKIT_LOG, "w") as log, contextlib.redirect_stdout(log):
         view = Path(tmp)
         _make_view(Path(dataroot), version, scenes, view)
         try:
-            summary = evaluate_nuscenes_detection(result_path, view, out_dir / DET_EVAL_DIR, version=version,
+            summary = evaluate_nuscenes_detection(result_path, view, log_dir, version=version,
                                                   eval_set=EVAL_SPLIT_NAME)
         except ImportError as exc:
             return dict.fromkeys(DET_KEYS), str(exc)
@@ -274,8 +293,9 @@ def evaluate(cfg: BEVerseConfig, model: nn.Module, dataset: Dataset, out_dir: st
     metrics = {"det": det, "map": acc.map_metrics(), "motion": acc.motion_metrics()}
     (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2))
     if verbose:
-        if reason:
-            print(f"detection metrics unavailable: {reason}", file=sys.stderr)
+        reasons = {**({"detection": reason} if reason else {}), **acc.null_reasons()}
+        for task, why in reasons.items():
+            print(f"{task} metrics unavailable: {why}", file=sys.stderr)
         print(format_metrics(metrics))
     return metrics
 

@@ -54,6 +54,10 @@ PAPER_BATCH_SIZE: dict[str, int] = {"tiny": 2, "small": 1, "tiny-1f": 8, "small-
 """Samples per GPU of the official configs; other presets default to :data:`DEFAULT_BATCH_SIZE`."""
 DEFAULT_BATCH_SIZE: int = 2
 
+DEFAULT_SPLIT = "train"
+MINI_SUFFIX, MINI_TRAIN_SPLIT = "-mini", "mini_train"
+"""With a ``v1.0-mini`` dataroot the default split falls back to mini_train (unless the dataroot defines train)."""
+
 LATEST = "latest.pth"
 LOG_FILE = "log.jsonl"
 CONFIG_FILE = "config.json"
@@ -80,7 +84,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="preset name (beverse.config.PRESETS)")
     parser.add_argument("--dataroot", required=True, help="nuScenes-schema dataroot")
     parser.add_argument("--version", default=None, help="table folder, e.g. v1.0-mini (default: the only v1.0-*)")
-    parser.add_argument("--split", default="train", help="scene split to train on")
+    parser.add_argument("--split", default=DEFAULT_SPLIT,
+                        help=f"scene split to train on (v1.0-mini without a {DEFAULT_SPLIT!r} split: {MINI_TRAIN_SPLIT})")
     parser.add_argument("--out", required=True, help="output folder (checkpoints, log.jsonl, config.json)")
     parser.add_argument("--epochs", type=int, default=EPOCHS)
     parser.add_argument("--max-iters", type=int, default=None,
@@ -407,10 +412,18 @@ def build_train_dataset(cfg: BEVerseConfig, args: argparse.Namespace, rank: int 
     """The augmented training set of ``args`` (version defaults to the dataroot's only ``v1.0-*`` folder);
     augmentation seeded by (seed, rank)."""
     from beverse.data.dataset import BEVerseDataset
+    from beverse.data.nuscenes import DataError
     from beverse.evaluate import resolve_version
 
     version = resolve_version(args.dataroot, args.version)
-    return BEVerseDataset(args.dataroot, version, cfg, args.split, train=True, seed=args.seed * 1000 + rank)
+    seed = args.seed * 1000 + rank
+    try:
+        return BEVerseDataset(args.dataroot, version, cfg, args.split, train=True, seed=seed)
+    except DataError:
+        # nuScenes-mini has no "train" split: its training scenes are "mini_train"
+        if not (args.split == DEFAULT_SPLIT and version.endswith(MINI_SUFFIX)):
+            raise
+        return BEVerseDataset(args.dataroot, version, cfg, MINI_TRAIN_SPLIT, train=True, seed=seed)
 
 
 class Trainer:

@@ -168,3 +168,28 @@ def test_cli_on_sample_data_with_the_devkit(tmp_path):
     assert all(v is None or math.isfinite(v) for v in metrics["det"].values())
     results = json.loads((tmp_path / "results_nusc.json").read_text())
     assert set(results["results"]) == set(first_scene)
+
+
+@pytest.mark.slow
+def test_generated_dataroot_train_then_eval_through_the_cli(tmp_path):
+    """End to end on a freshly generated 1-scene dataroot: `beverse train` 2 steps, then `beverse eval` with the
+    devkit on the whole scene (motion is scored on the samples whose 7 frames are valid)."""
+    pytest.importorskip("beverse.data.generate_cli")
+    pytest.importorskip("nuscenes.eval.detection.evaluate")
+    from beverse.cli import main as cli_main
+
+    root, train_out, eval_out = tmp_path / "root", tmp_path / "train", tmp_path / "eval"
+    assert cli_main(["generate", "--out", str(root), "--scenes", "1", "--samples-per-scene", "8",
+                     "--image-size", "352x198", "--lidar-beams", "8", "--lidar-azimuths", "90"]) == 0
+    # no --split: a v1.0-mini dataroot without a "train" split trains on mini_train
+    assert cli_main(["train", "--config", "nano", "--dataroot", str(root),
+                     "--out", str(train_out), "--max-iters", "2", "--batch-size", "1", "--threads", "1"]) == 0
+    assert cli_main(["eval", "--config", "nano", "--checkpoint", str(train_out / "latest.pth"), "--dataroot",
+                     str(root), "--out", str(eval_out), "--threads", "1"]) == 0
+    metrics = json.loads((eval_out / "metrics.json").read_text())
+    assert all(v is None or 0.0 <= v for v in metrics["det"].values())  # TP errors may be NaN -> null
+    assert 0.0 <= metrics["det"]["mAP"] <= 1.0 and 0.0 <= metrics["det"]["NDS"] <= 1.0
+    assert all(v is not None and 0.0 <= v <= 100.0 for v in metrics["map"].values())
+    assert all(v is not None and 0.0 <= v <= 100.0 for v in metrics["motion"].values())
+    assert (eval_out / "det_eval" / "metrics_summary.json").is_file()
+    assert len(json.loads((eval_out / "results_nusc.json").read_text())["results"]) == 8
