@@ -421,6 +421,18 @@ def test_bev_aug_consistency(seed):
         np.testing.assert_allclose((pc1[:2] / pc1[2]).numpy(), (pc0[:2] / pc0[2]).numpy(), atol=1e-9)
 
 
+def test_train_replaces_items_without_boxes(dataroot):
+    """mmdet3d filter_empty_gt: scene B has no annotation, so training never returns one of its samples."""
+    ds = BEVerseDataset(dataroot, VERSION, small_config("tiny-1f"), train=True, seed=0, train_resize_lim=(0.9, 1.2))
+    b0 = ds.index_of("aaaa-scene-b-s0")
+    for _ in range(3):
+        it = ds[b0]
+        assert it["meta"]["scene_name"] == "scene-0061" and len(it["gt_labels"]) > 0
+    keep = BEVerseDataset(dataroot, VERSION, small_config("tiny-1f"), train=True, seed=0,
+                          train_resize_lim=(0.9, 1.2), filter_empty_gt=False)
+    assert keep[b0]["meta"]["sample_token"] == "aaaa-scene-b-s0"
+
+
 def test_bev_aug_in_dataset_rotates_boxes_with_extrinsics(dataroot):
     ds = BEVerseDataset(dataroot, VERSION, small_config(), split="synth_a", train=True, seed=3,
                         train_resize_lim=(0.9, 1.2))

@@ -46,6 +46,7 @@ __all__ = ["BEVerseDataset", "collate", "IMAGENET_MEAN", "IMAGENET_STD", "load_i
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+EMPTY_GT_RETRIES = 20
 _MEAN = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
 _STD = torch.tensor(IMAGENET_STD).view(3, 1, 1)
 
@@ -76,15 +77,17 @@ class BEVerseDataset(torch.utils.data.Dataset):
         train: training augmentation (image-view + BEV) instead of the deterministic test transform.
         seed: seed of the augmentation RNG (per process); None = OS entropy.
         train_resize_lim: override of ``config.train_resize_lim`` (factor on the stored image).
+        filter_empty_gt: in training, replace items without detection boxes (mmdet3d ``filter_empty_gt``).
     """
 
     def __init__(self, dataroot: str | Path, version: str, config: BEVerseConfig, split: str | None = None,
                  train: bool = False, *, seed: int | None = None,
-                 train_resize_lim: tuple[float, float] | None = None) -> None:
+                 train_resize_lim: tuple[float, float] | None = None, filter_empty_gt: bool = True) -> None:
         self.dataroot = Path(dataroot)
         self.version = version
         self.config = config
         self.train = train
+        self.filter_empty_gt = filter_empty_gt
         self.tables = NuScenesTables(self.dataroot, version)
         self.maps = MapStore(self.dataroot)
         self.camera_names: tuple[str, ...] = CAMERA_NAMES
@@ -255,8 +258,21 @@ class BEVerseDataset(torch.utils.data.Dataset):
     # -- item --------------------------------------------------------------------------------------------------
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        """The item of ``index``. Training (``filter_empty_gt``): an item without any detection box is replaced by
+        the item of another random index, as mmdet3d does (at most ``EMPTY_GT_RETRIES`` draws; then the empty
+        item is returned)."""
         if not 0 <= index < len(self):
             raise IndexError(index)
+        item = self._build(index)
+        if self.train and self.filter_empty_gt:
+            rng = self._generator()
+            for _ in range(EMPTY_GT_RETRIES):
+                if len(item["gt_labels"]):
+                    break
+                item = self._build(int(rng.integers(len(self))))
+        return item
+
+    def _build(self, index: int) -> dict[str, Any]:
         window = self.window(index)
         present = self.info(index)
         bev = sample_bev_aug(self._generator()) if self.train else BevAug()
