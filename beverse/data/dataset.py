@@ -47,8 +47,8 @@ __all__ = ["BEVerseDataset", "collate", "IMAGENET_MEAN", "IMAGENET_STD", "load_i
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 EMPTY_GT_RETRIES = 20
-_MEAN = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
-_STD = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+_MEAN_255 = torch.tensor(IMAGENET_MEAN) * 255.0
+_INV_STD_255 = 1.0 / (torch.tensor(IMAGENET_STD) * 255.0)
 
 
 def load_image(path: Path) -> Image.Image:
@@ -63,8 +63,10 @@ def load_image(path: Path) -> Image.Image:
 
 
 def _to_tensor(img: Image.Image) -> torch.Tensor:
-    arr = torch.from_numpy(np.asarray(img, dtype=np.uint8).copy()).permute(2, 0, 1).to(torch.float32) / 255.0
-    return (arr - _MEAN) / _STD
+    """RGB image -> [3, H, W] float32, (x / 255 - mean) / std."""
+    arr = torch.from_numpy(np.array(img, dtype=np.float32))  # [H, W, 3], own copy
+    arr.sub_(_MEAN_255).mul_(_INV_STD_255)
+    return arr.permute(2, 0, 1).contiguous()
 
 
 class BEVerseDataset(torch.utils.data.Dataset):
@@ -215,18 +217,22 @@ class BEVerseDataset(torch.utils.data.Dataset):
         depth_paths: list[dict[str, str | None]] = []
         l2e_r, l2e_t = present.lidar2ego_rotation, present.lidar2ego_translation
         rng = self._generator() if self.train else None
-        augs = {}
+        augs: dict[str, Any] = {}
+        done: dict[Path, torch.Tensor] = {}
         for si, k in enumerate(window[:s]):
             info = self.info(k) if k >= 0 else present
             paths.append({})
             depth_paths.append({})
             for ci, cam in enumerate(self.camera_names):
                 ci_info = info.cams[cam]
-                img = load_image(ci_info.data_path)
-                if cam not in augs:  # one augmentation per camera, shared by all frames
-                    self._check_resize(img.size)
-                    augs[cam] = sample_image_aug(img.size, (fh, fw), self.resize_lim, rng, self.train)
-                imgs[si, ci] = _to_tensor(apply_image_aug(img, augs[cam]))
+                if ci_info.data_path in done:  # a substituted past frame: same image, same augmentation
+                    imgs[si, ci] = done[ci_info.data_path]
+                else:
+                    img = load_image(ci_info.data_path)
+                    if cam not in augs:  # one augmentation per camera, shared by all frames
+                        self._check_resize(img.size)
+                        augs[cam] = sample_image_aug(img.size, (fh, fw), self.resize_lim, rng, self.train)
+                    imgs[si, ci] = done[ci_info.data_path] = _to_tensor(apply_image_aug(img, augs[cam]))
                 post_rots[si, ci], post_trans[si, ci] = image_aug_matrices(augs[cam])
                 intrins[si, ci] = torch.from_numpy(ci_info.intrinsic).to(torch.float32)
                 r = l2e_r @ ci_info.sensor2lidar_rotation
