@@ -80,6 +80,17 @@ FUTURE_INPUT_KEYS: tuple[str, ...] = (MOTION_SEGMENTATION, INSTANCE_CENTERNESS, 
 # ---------------------------------------------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------------------------------------------
+def apply_prior_init(model: BEVerse) -> None:
+    """The init the official configs intend but never apply (spec 11, quirk 20): focal-loss prior bias -2.19 on the
+    CenterPoint heatmaps and the motion centerness head. Makes from-scratch training start from sane losses."""
+    decoders = model.pts_bbox_head.task_decoders
+    with torch.no_grad():
+        if "3dod" in decoders:
+            decoders["3dod"].init_heatmap_bias()
+        if "motion" in decoders:
+            decoders["motion"].init_center_bias()
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="preset name (beverse.config.PRESETS)")
     parser.add_argument("--dataroot", required=True, help="nuScenes-schema dataroot")
@@ -99,6 +110,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ImageNet backbone weights (official Swin release, or torchvision ResNet), non-strict")
     parser.add_argument("--cbgs", action="store_true", help="CBGS class-balanced resampling of the train set")
     parser.add_argument("--log-every", type=int, default=10, help="iterations per log line")
+    parser.add_argument("--official-init", action="store_true",
+                        help="keep the official effective init (quirk 20: the -2.19 heatmap / centerness priors are "
+                             "never applied upstream); by default they are applied when training from scratch")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
 
 
@@ -450,6 +464,8 @@ class Trainer:
         self.total_iters = args.max_iters or args.epochs * self.iters_per_epoch
 
         module = model if model is not None else BEVerse(cfg)
+        if not getattr(args, "official_init", False) and not args.resume:
+            apply_prior_init(module)
         if args.swin_imagenet:
             missing, unexpected = load_imagenet_backbone(module, args.swin_imagenet)
             self._print(f"ImageNet backbone init from {args.swin_imagenet}: "
