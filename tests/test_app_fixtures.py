@@ -107,3 +107,118 @@ class FakeDataset:
                         "image_paths": [{c: f"/nonexistent/{c}.jpg" for c in CAMERA_NAMES}] * s,
                         "depth_paths": [self._depth_paths(token)] * s, "frame_tokens": window}
         return item
+
+
+class ViserWsClient:
+    """A raw viser websocket client standing in for a browser tab (own thread + asyncio loop).
+
+    Frames: ``[u64 len(msgpack)] [u64 len(zstd)] [zstd(msgpack {"messages": [...]})] [buffers]`` (see the viewer
+    notes); every decoded message dict is appended to ``messages``.
+    """
+
+    def __init__(self, port: int) -> None:
+        import asyncio
+        import threading
+
+        self.port = port
+        self.messages: list[dict] = []
+        self._cv = threading.Condition()
+        self._loop = asyncio.new_event_loop()
+        self._ws = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
+        self._thread.start()
+        self._call(self._connect())
+
+    def _call(self, coro, timeout: float = 30.0):
+        import asyncio
+
+        return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout)
+
+    async def _connect(self) -> None:
+        import asyncio
+
+        import viser
+        import websockets
+
+        self._ws = await websockets.connect(f"ws://127.0.0.1:{self.port}",
+                                            subprotocols=[f"viser-v{viser.__version__}"], max_size=None)
+        self._reader = asyncio.ensure_future(self._read())
+        await self.send_async({"type": "ViewerCameraMessage", "wxyz": [1, 0, 0, 0], "position": [-20, -20, 30],
+                               "fov": 1.0, "near": 0.01, "far": 1000.0, "image_height": 600, "image_width": 960,
+                               "look_at": [0, 0, 0], "up_direction": [0, 0, 1]})
+
+    async def _read(self) -> None:
+        import msgspec
+        import zstandard
+
+        dec = zstandard.ZstdDecompressor()
+        try:
+            async for raw in self._ws:
+                if not isinstance(raw, bytes) or len(raw) < 16:
+                    continue
+                n_inner, n_comp = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+                payload = msgspec.msgpack.decode(dec.decompress(raw[16:16 + n_comp], max_output_size=n_inner))
+                msgs = payload.get("messages", []) if isinstance(payload, dict) else []
+                with self._cv:
+                    self.messages.extend(m for m in msgs if isinstance(m, dict))
+                    self._cv.notify_all()
+        except Exception:
+            pass
+
+    async def send_async(self, msg: dict) -> None:
+        import msgspec
+
+        await self._ws.send(msgspec.msgpack.encode(msg))
+
+    def send(self, msg: dict) -> None:
+        self._call(self.send_async(msg))
+
+    def wait_for(self, pred, timeout: float = 60.0, start: int = 0) -> dict:
+        """First message (index >= start) with ``pred(msg)`` true; raises TimeoutError."""
+        import time
+
+        t0 = time.monotonic()
+        with self._cv:
+            while True:
+                for m in self.messages[start:]:
+                    if pred(m):
+                        return m
+                left = timeout - (time.monotonic() - t0)
+                if left <= 0:
+                    raise TimeoutError("no matching viser message")
+                self._cv.wait(left)
+
+    def gui(self, label: str) -> dict:
+        """The GUI creation message whose props carry ``label``."""
+        return self.wait_for(lambda m: m.get("type", "").startswith("Gui") and
+                             (m.get("props") or {}).get("label") == label)
+
+    def set_value(self, label: str, value) -> None:
+        self.send({"type": "GuiUpdateMessage", "uuid": self.gui(label)["uuid"], "updates": {"value": value}})
+
+    def close(self) -> None:
+        async def _close():
+            await self._ws.close()
+        try:
+            self._call(_close(), timeout=5)
+        finally:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(timeout=5)
+
+
+def primed_model(cfg_name: str = "nano", seed: int = 0):
+    """A seeded random-weight model whose decoder biases make every output non-trivial: confident car boxes
+    (group 0), vehicle foreground with instance centres (hence trajectories), the other groups silent."""
+    from beverse.model.beverse import BEVerse
+
+    torch.manual_seed(seed)
+    model = BEVerse(get_config(cfg_name)).eval()
+    dec = model.pts_bbox_head.task_decoders
+    with torch.no_grad():
+        for g, head in enumerate(dec["3dod"].task_heads):
+            head.heatmap[-1].bias.fill_(1.0 if g == 0 else -4.0)
+        m = dec["motion"].task_heads
+        m["segmentation"][-1].bias.copy_(torch.tensor([-3.0, 3.0]))
+        m["instance_center"][-1].bias.fill_(1.0)
+    return model

@@ -42,6 +42,10 @@ class StudioBackend(Protocol):
 
     def depth_probe(self, token: str, camera: str, u: float, v: float) -> DepthProbe: ...
 
+    def validate_grids(self, grids: dict[str, BEVGrid]) -> None:
+        """Raise ``ValueError`` (with the reason) if a task grid cannot be used."""
+        ...
+
     def trained_grids(self) -> dict[str, BEVGrid]:
         """Grid each task was trained on (slider defaults)."""
         ...

@@ -1,0 +1,211 @@
+"""The FastAPI application: JSON API under ``/api`` (OpenAPI at ``/docs``) and the landing page at ``/``.
+
+Every model call is awaited on the studio's worker thread, so no request blocks the event loop. Domain errors map
+to 4xx with a message (unknown token 404, bad camera / pixel / grid 422); anything unexpected is a 500 JSON reply
+and the server keeps running.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+
+import cv2
+import numpy as np
+from fastapi import FastAPI, Query, Request
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
+
+from beverse.config import CAMERA_NAMES
+from app import schemas
+from app.dataset_view import UnknownToken
+from app.grids import MAX_CELLS, MIN_CELLS_PER_AXIS, GridError, GridsUpdate, TaskGrid, to_bev_grid, validate_grid
+from app.landing import landing_html
+from app.recordings import RecordingNotFound
+from app.session import UnknownCamera
+from app.studio import Studio
+from viewers.backend import FrameRequest
+from viewers.bev_layers import forward_up
+from viewers.depth import PixelOutsideImage
+from viewers.frame import BevLayer
+
+log = logging.getLogger("beverse.studio")
+TITLE = "BEVerse Studio"
+
+
+class InvalidRequest(ValueError):
+    """A well-formed request asking for something out of range (422)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+class LayerNotAvailable(LookupError):
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def _error(status: int, message: str) -> JSONResponse:
+    return JSONResponse(status_code=status, content={"detail": message})
+
+
+def create_app(studio: Studio) -> FastAPI:
+    app = FastAPI(title=TITLE, description="BEVerse (multi-camera BEV perception and prediction), live.")
+
+    @app.exception_handler(UnknownToken)
+    async def _unknown(_: Request, exc: UnknownToken) -> JSONResponse:
+        return _error(404, str(exc))
+
+    @app.exception_handler(RecordingNotFound)
+    async def _no_recording(_: Request, exc: RecordingNotFound) -> JSONResponse:
+        return _error(404, str(exc))
+
+    @app.exception_handler(LayerNotAvailable)
+    async def _no_layer(_: Request, exc: LayerNotAvailable) -> JSONResponse:
+        return _error(404, str(exc))
+
+    @app.exception_handler(UnknownCamera)
+    async def _camera(_: Request, exc: UnknownCamera) -> JSONResponse:
+        return _error(422, str(exc))
+
+    @app.exception_handler(PixelOutsideImage)
+    async def _pixel(_: Request, exc: PixelOutsideImage) -> JSONResponse:
+        return _error(422, str(exc))
+
+    @app.exception_handler(InvalidRequest)
+    async def _invalid(_: Request, exc: InvalidRequest) -> JSONResponse:
+        return _error(422, str(exc))
+
+    @app.exception_handler(GridError)
+    async def _grid(_: Request, exc: GridError) -> JSONResponse:
+        return _error(422, str(exc))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_: Request, exc: Exception) -> JSONResponse:
+        log.exception("request failed")
+        return _error(500, f"internal error: {type(exc).__name__}: {exc}")
+
+    def request_grids(grids: dict[str, TaskGrid] | None) -> dict:
+        out = studio.grids()
+        for task, spec in (grids or {}).items():
+            trained = studio.session.trained_grids().get(task)
+            if trained is None:
+                raise GridError(f"unknown task {task!r}; this model has {', '.join(studio.session.tasks)}")
+            out[task] = validate_grid(task, to_bev_grid(spec, trained), studio.session.bev_grid, studio.session.tasks)
+        return out
+
+    # -- pages ------------------------------------------------------------------------------------------------
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    async def landing() -> HTMLResponse:
+        return HTMLResponse(landing_html(TITLE, studio.status_line(), studio.scenes(), studio.links.viser,
+                                         studio.links.rerun))
+
+    # -- API --------------------------------------------------------------------------------------------------
+    @app.get("/api/health", response_model=schemas.Health)
+    async def health() -> schemas.Health:
+        s = studio.session
+        return schemas.Health(status="ok", model=s.model.cfg.name, tasks=list(s.tasks),
+                              random_weights=s.random_weights, checkpoint=s.checkpoint, dataset=studio.dataset_label,
+                              viewers={"viser": studio.links.viser, "rerun": studio.links.rerun})
+
+    @app.get("/api/stats")
+    async def stats() -> dict:
+        return await studio.run(studio.session.stats)
+
+    @app.get("/api/scenes", response_model=list[schemas.SceneOut])
+    async def scenes() -> list[schemas.SceneOut]:
+        return [schemas.SceneOut(name=s.name, token=s.token, sample_count=len(s.sample_tokens))
+                for s in studio.scenes()]
+
+    @app.get("/api/scenes/{token}/samples", response_model=list[schemas.SampleOut])
+    async def samples(token: str) -> list[schemas.SampleOut]:
+        scene = studio.session.data.scene(token)
+        return [schemas.SampleOut(token=t, index=i, scene_token=scene.token)
+                for i, t in enumerate(scene.sample_tokens)]
+
+    @app.post("/api/samples/{token}/predict", response_model=schemas.PredictResponse)
+    async def predict(token: str, body: schemas.PredictRequest | None = None) -> schemas.PredictResponse:
+        body = body or schemas.PredictRequest()
+        studio.session.data.locate(token)
+        request = FrameRequest.with_grids(request_grids(body.grids), body.align, body.temporal)
+        r = await studio.predict(token, request)
+        return schemas.predict_out(r.frame, body.score_threshold, r.timings, r.work, r.totals, r.cache)
+
+    @app.get("/api/samples/{token}/depth", response_model=schemas.DepthOut)
+    async def depth(token: str, camera: str = Query("CAM_FRONT", description=", ".join(CAMERA_NAMES)),
+                    u: float = Query(..., description="network-input column, pixels"),
+                    v: float = Query(..., description="network-input row, pixels")) -> schemas.DepthOut:
+        studio.session.data.locate(token)
+        return schemas.depth_out(await studio.depth(token, camera, u, v))
+
+    @app.get("/api/grids", response_model=schemas.GridsOut)
+    async def get_grids() -> schemas.GridsOut:
+        return grids_out()
+
+    @app.put("/api/grids", response_model=schemas.GridsOut)
+    async def put_grids(body: GridsUpdate) -> schemas.GridsOut:
+        trained = studio.session.trained_grids()
+        new = {}
+        for task, spec in body.grids.items():
+            if task not in trained:
+                raise GridError(f"unknown task {task!r}; this model has {', '.join(studio.session.tasks)}")
+            new[task] = to_bev_grid(spec, trained[task])
+        studio.set_grids(new, reset=body.reset)
+        return grids_out()
+
+    def grids_out() -> schemas.GridsOut:
+        trained, current = studio.session.trained_grids(), studio.grids()
+        return schemas.GridsOut(
+            tasks={t: schemas.GridOut(grid=TaskGrid.of(current[t]), trained=TaskGrid.of(trained[t]),
+                                      shape=list(current[t].shape)) for t in trained},
+            bev_extent=TaskGrid.of(studio.session.bev_grid), max_cells=MAX_CELLS,
+            min_cells_per_axis=MIN_CELLS_PER_AXIS)
+
+    @app.get("/api/samples/{token}/bev/{layer}.png", responses={200: {"content": {"image/png": {}}}},
+             response_class=Response)
+    async def bev_png(token: str, layer: str,
+                      t: int = Query(0, ge=0, description="horizon step (motion) or input frame (feature norm)"),
+                      align: bool = True, temporal: bool = True) -> Response:
+        """A BEV layer as PNG, ego forward at the top and ego left on the left."""
+        studio.session.data.locate(token)
+        try:
+            kind = BevLayer(layer)
+        except ValueError:
+            raise LayerNotAvailable(f"unknown layer {layer!r}; layers are "
+                                    f"{', '.join(l.value for l in BevLayer)}") from None
+        r = await studio.predict(token, studio.default_request(align, temporal))
+        img = r.frame.bev.get(kind)
+        if img is None:
+            raise LayerNotAvailable(f"layer {layer!r} is not available for this model / sample")
+        if t >= len(img.images):
+            raise InvalidRequest(f"t={t} is out of range: layer {layer!r} has steps 0..{len(img.images) - 1}")
+        png = await asyncio.to_thread(_png, forward_up(img.at(t)))
+        return Response(png, media_type="image/png")
+
+    @app.post("/api/recordings", response_model=schemas.RecordingOut, status_code=201)
+    async def create_recording(body: schemas.RecordingRequest) -> schemas.RecordingOut:
+        scene = studio.session.data.scene(body.scene)
+        n = len(scene.sample_tokens)
+        stop = n if body.stop is None else body.stop
+        if not (body.start < stop <= n):
+            raise InvalidRequest(f"sample range {body.start}:{stop} is not inside the scene's 0:{n}")
+        tokens = list(scene.sample_tokens[body.start:stop])
+        request = studio.default_request(body.align, body.temporal)
+        path = await asyncio.to_thread(studio.record, tokens, scene.name, body.start, stop, request)
+        return schemas.RecordingOut(name=path.name, url=f"/api/recordings/{path.name}", frames=len(tokens),
+                                    bytes=path.stat().st_size)
+
+    @app.get("/api/recordings", response_model=list[str])
+    async def list_recordings() -> list[str]:
+        return [p.name for p in studio.recordings.list()]
+
+    @app.get("/api/recordings/{name}", response_class=FileResponse)
+    async def get_recording(name: str) -> FileResponse:
+        path = studio.recordings.resolve(name)
+        return FileResponse(path, media_type="application/octet-stream", filename=path.name)
+
+    return app
+
+
+def _png(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    assert ok
+    return buf.tobytes()

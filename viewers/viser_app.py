@@ -1,0 +1,410 @@
+"""The viser viewer of the studio: one GUI and one scene per browser tab (``client.gui`` / ``client.scene``), so two
+browsers never fight over a slider.
+
+Each client has a refresh thread. GUI callbacks only record what changed and wake it; it then coalesces bursts of
+slider events into one model call (through :class:`viewers.backend.StudioBackend`, which runs the model on the
+app's worker thread) and one redraw. Display-only changes (timestep, score threshold, layers) redraw the cached
+frame without touching the model.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import viser
+import viser.uplot
+
+from beverse.config import CAMERA_NAMES, BEVGrid
+from viewers.backend import FrameRequest, SceneSummary, StudioBackend
+from viewers.camera_panels import camera_panel
+from viewers.frame import DepthProbe, StudioFrame
+from viewers.viser_export import scene_html
+from viewers.viser_scene import MapMode, Overlay, SceneDrawer, ViewState
+
+log = logging.getLogger("beverse.viser")
+
+PLAY_INTERVAL_S = 1.0
+GRID_SLIDER_STEP = 0.4
+STEP_RANGE = (0.1, 3.2, 0.05)
+
+
+@dataclass
+class TaskGridControls:
+    x: Any
+    y: Any
+    step: Any
+
+
+@dataclass
+class ClientControls:
+    """GUI handles of one client (tests look them up by label)."""
+
+    status: Any = None
+    scene: Any = None
+    sample: Any = None
+    play: Any = None
+    temporal: Any = None
+    align: Any = None
+    grids: dict[str, TaskGridControls] = field(default_factory=dict)
+    reset_grids: Any = None
+    timestep: Any = None
+    score: Any = None
+    overlays: dict[Overlay, Any] = field(default_factory=dict)
+    map_mode: Any = None
+    toggles: dict[str, Any] = field(default_factory=dict)
+    probe_camera: Any = None
+    probe_u: Any = None
+    probe_v: Any = None
+    probe_plot: Any = None
+    probe_text: Any = None
+    camera_images: dict[str, Any] = field(default_factory=dict)
+    share: Any = None
+    stats: Any = None
+
+
+class ClientView:
+    """State, GUI and scene of one connected browser tab."""
+
+    def __init__(self, client: viser.ClientHandle, backend: StudioBackend) -> None:
+        self.client = client
+        self.backend = backend
+        self.scenes: list[SceneSummary] = backend.scenes()
+        self.view = ViewState()
+        self.drawer = SceneDrawer(client.scene)
+        self.frame: StudioFrame | None = None
+        self.probe: DepthProbe | None = None
+        self.frames_received = 0
+        self.last_share: str | None = None
+        self.errors: list[str] = []
+        self._trained = backend.trained_grids()
+        self._extent = backend.bev_extent()
+        self._grids: dict[str, BEVGrid] = dict(self._trained)
+        self._good_grids: dict[str, BEVGrid] = dict(self._trained)
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._idle = threading.Event()
+        self._stop = False
+        self._need_predict = True
+        self._need_probe = True
+        self._need_redraw = True
+        self._quiet = 0  # > 0 while the view itself moves the grid sliders (revert / reset)
+        self.c = ClientControls()
+        self._image_size = (0, 0)
+        self._build_gui()
+        self._thread = threading.Thread(target=self._loop, name=f"viser-client-{client.client_id}", daemon=True)
+        self._thread.start()
+        self._wake.set()
+
+    # -- GUI --------------------------------------------------------------------------------------------------
+    def _build_gui(self) -> None:
+        gui, c = self.client.gui, self.c
+        c.status = gui.add_markdown(f"**BEVerse Studio** · {self.backend.status_line()}")
+        with gui.add_folder("Sample"):
+            names = [s.name for s in self.scenes] or ["(no scenes)"]
+            c.scene = gui.add_dropdown("scene", names, initial_value=names[0])
+            n = len(self.scenes[0].sample_tokens) if self.scenes else 1
+            c.sample = gui.add_slider("sample", min=0, max=max(n - 1, 1), step=1, initial_value=0)
+            c.play = gui.add_checkbox("play", False)
+        with gui.add_folder("Model"):
+            c.temporal = gui.add_checkbox("temporal fusion", True)
+            c.align = gui.add_checkbox("ego-motion alignment", True)
+            ex = self._extent
+            for task, g in self._trained.items():
+                with gui.add_folder(f"grid sampler: {task}", expand_by_default=False):
+                    c.grids[task] = TaskGridControls(
+                        x=gui.add_multi_slider(f"{task} x range (m)", min=ex.xbound[0], max=ex.xbound[1],
+                                               step=GRID_SLIDER_STEP, initial_value=(g.xbound[0], g.xbound[1]),
+                                               min_range=GRID_SLIDER_STEP),
+                        y=gui.add_multi_slider(f"{task} y range (m)", min=ex.ybound[0], max=ex.ybound[1],
+                                               step=GRID_SLIDER_STEP, initial_value=(g.ybound[0], g.ybound[1]),
+                                               min_range=GRID_SLIDER_STEP),
+                        step=gui.add_slider(f"{task} cell size (m)", min=STEP_RANGE[0], max=STEP_RANGE[1],
+                                            step=STEP_RANGE[2], initial_value=round(g.xbound[2], 2)))
+            c.reset_grids = gui.add_button("reset grids")
+        with gui.add_folder("Display"):
+            n_future = 4
+            c.timestep = gui.add_slider("future timestep", min=0, max=max(n_future, 1), step=1, initial_value=0)
+            c.score = gui.add_slider("score threshold", min=0.0, max=1.0, step=0.01,
+                                     initial_value=self.view.score_threshold)
+            for o in Overlay:
+                c.overlays[o] = gui.add_checkbox(o.value, o in self.view.overlays)
+            c.map_mode = gui.add_dropdown("map shows", [m.value for m in MapMode], initial_value=MapMode.PRED.value)
+            for key, label, val in (("pred", "predicted boxes", True), ("gt", "GT boxes", True),
+                                    ("points", "lifted points", True), ("cameras", "camera frustums", True),
+                                    ("trajectories", "trajectories", True)):
+                c.toggles[key] = gui.add_checkbox(label, val)
+        with gui.add_folder("Depth probe"):
+            c.probe_camera = gui.add_dropdown("probe camera", list(CAMERA_NAMES), initial_value="CAM_FRONT")
+            c.probe_u = gui.add_slider("probe u (px)", min=0, max=351, step=1, initial_value=176)
+            c.probe_v = gui.add_slider("probe v (px)", min=0, max=127, step=1, initial_value=64)
+            c.probe_plot = gui.add_uplot(
+                (np.arange(2, dtype=np.float64), np.zeros(2), np.zeros(2)),
+                (viser.uplot.Series(label="depth (m)"),
+                 viser.uplot.Series(label="p(depth)", stroke="#1f77b4", fill="rgba(31,119,180,0.3)", width=2),
+                 viser.uplot.Series(label="GT depth", stroke="#d62728", width=2)),
+                title="depth distribution", scales={"x": {"time": False}}, aspect=1.6)
+            c.probe_text = gui.add_markdown("")
+        with gui.add_folder("Cameras (image | expected depth | entropy)", expand_by_default=False):
+            blank = np.zeros((8, 24, 3), np.uint8)
+            for cam in CAMERA_NAMES:
+                c.camera_images[cam] = gui.add_image(blank, label=cam, format="jpeg")
+        c.share = gui.add_button("Share: download offline HTML")
+        c.stats = gui.add_markdown("")
+        self._bind()
+
+    def _bind(self) -> None:
+        c = self.c
+        c.scene.on_update(self._on_scene)
+        for h in (c.sample, c.temporal, c.align):
+            h.on_update(lambda _: self._mark(predict=True, probe=True))
+        for tc in c.grids.values():
+            for h in (tc.x, tc.y, tc.step):
+                h.on_update(lambda _: self._on_grid())
+        c.reset_grids.on_click(lambda _: self._reset_grids())
+        for h in [c.timestep, c.score, c.map_mode, *c.overlays.values(), *c.toggles.values()]:
+            h.on_update(lambda _: self._mark())
+        for h in (c.probe_camera, c.probe_u, c.probe_v):
+            h.on_update(lambda _: self._mark(probe=True))
+        c.play.on_update(lambda _: self._mark())
+        c.share.on_click(lambda _: self._share())
+
+    def _mark(self, predict: bool = False, probe: bool = False) -> None:
+        with self._lock:
+            self._need_predict |= predict
+            self._need_probe |= probe
+            self._need_redraw = True
+            self._idle.clear()
+        self._wake.set()
+
+    def _on_scene(self, _: Any) -> None:
+        scene = self._scene()
+        self.c.sample.max = max(len(scene.sample_tokens) - 1, 1)
+        self.c.sample.value = 0
+        self._mark(predict=True, probe=True)
+
+    def _on_grid(self) -> None:
+        with self._lock:
+            if self._quiet:
+                return
+        grids = {}
+        for task, tc in self.c.grids.items():
+            base = self._trained[task]
+            step = float(tc.step.value)
+            x0, x1 = (float(v) for v in tc.x.value)
+            y0, y1 = (float(v) for v in tc.y.value)
+            grids[task] = BEVGrid((x0, x1, step), (y0, y1, step), base.zbound)
+        changed = {t: g for t, g in grids.items() if g != self._grids.get(t)}
+        if not changed:
+            return
+        try:
+            self.backend.validate_grids(changed)
+        except ValueError as exc:
+            self._notify("grid refused", str(exc), "red")
+            self._set_grid_sliders(self._good_grids)
+            return
+        with self._lock:
+            self._grids.update(changed)
+        self._mark(predict=True)
+
+    def _set_grid_sliders(self, grids: dict[str, BEVGrid]) -> None:
+        with self._lock:
+            self._quiet += 1
+        try:
+            for task, g in grids.items():
+                tc = self.c.grids[task]
+                tc.x.value = (g.xbound[0], g.xbound[1])
+                tc.y.value = (g.ybound[0], g.ybound[1])
+                tc.step.value = round(g.xbound[2], 2)
+        finally:
+            with self._lock:
+                self._quiet -= 1
+
+    def _reset_grids(self) -> None:
+        self._set_grid_sliders(self._trained)
+        with self._lock:
+            self._grids = dict(self._trained)
+        self._mark(predict=True)
+
+    def _notify(self, title: str, body: str, color: str = "blue") -> None:
+        if color == "red":
+            self.errors.append(body)
+        try:
+            self.client.add_notification(title, body, auto_close_seconds=6.0, color=color)
+        except Exception:  # a closing tab
+            log.debug("notification failed", exc_info=True)
+
+    def _share(self) -> None:
+        if self.frame is None:
+            return
+        html = scene_html(self.frame, self._view_state())
+        name = f"beverse_{self.frame.scene_name}_{self.frame.index_in_scene:03d}.html"
+        self.client.send_file_download(name, html.encode("utf-8"))
+        self.last_share = html
+
+    # -- state ------------------------------------------------------------------------------------------------
+    def _scene(self) -> SceneSummary:
+        name = self.c.scene.value
+        return next((s for s in self.scenes if s.name == name), self.scenes[0])
+
+    def current_token(self) -> str:
+        scene = self._scene()
+        i = int(np.clip(int(self.c.sample.value), 0, len(scene.sample_tokens) - 1))
+        return scene.sample_tokens[i]
+
+    def current_request(self) -> FrameRequest:
+        with self._lock:
+            grids = dict(self._grids)
+        changed = {t: g for t, g in grids.items() if g != self._trained[t]}
+        return FrameRequest.with_grids(changed, bool(self.c.align.value), bool(self.c.temporal.value))
+
+    def _view_state(self) -> ViewState:
+        c = self.c
+        return ViewState(score_threshold=float(c.score.value), timestep=int(c.timestep.value),
+                         overlays={o for o, h in c.overlays.items() if h.value}, map_mode=MapMode(c.map_mode.value),
+                         show_pred=c.toggles["pred"].value, show_gt=c.toggles["gt"].value,
+                         show_points=c.toggles["points"].value, show_cameras=c.toggles["cameras"].value,
+                         show_trajectories=c.toggles["trajectories"].value)
+
+    def wait_idle(self, timeout: float = 60.0) -> bool:
+        """Block until the refresh thread has handled every pending change (tests)."""
+        return self._idle.wait(timeout)
+
+    # -- refresh thread ---------------------------------------------------------------------------------------
+    def _loop(self) -> None:
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            if self._stop:
+                return
+            with self._lock:
+                predict, probe, redraw = self._need_predict, self._need_probe, self._need_redraw
+                self._need_predict = self._need_probe = self._need_redraw = False
+            try:
+                self._refresh(predict or self.frame is None, probe, redraw)
+            except ValueError as exc:
+                self._notify("request refused", str(exc), "red")
+            except Exception as exc:  # keep the tab alive whatever happens
+                log.exception("viser refresh failed")
+                self._notify("error", f"{type(exc).__name__}: {exc}", "red")
+            with self._lock:
+                pending = self._need_predict or self._need_probe or self._need_redraw
+            if pending:
+                self._wake.set()
+                continue
+            if self.c.play.value and not self._stop:
+                time.sleep(PLAY_INTERVAL_S)
+                if self.c.play.value and not self._stop:
+                    scene = self._scene()
+                    self.c.sample.value = (int(self.c.sample.value) + 1) % len(scene.sample_tokens)
+                    continue
+            self._idle.set()
+
+    def _refresh(self, predict: bool, probe: bool, redraw: bool) -> None:
+        token = self.current_token()
+        if predict:
+            self.frame = self.backend.frame(token, self.current_request())
+            self.frames_received += 1
+            self._sync_ranges(self.frame)
+        if self.frame is None:
+            return
+        view = self._view_state()
+        if probe or predict:
+            cam = self.c.probe_camera.value
+            self.probe = self.backend.depth_probe(token, cam, float(self.c.probe_u.value), float(self.c.probe_v.value))
+        with self.client.atomic():
+            if redraw or predict:
+                self.drawer.draw(self.frame, view)
+            self.drawer.draw_probe(self.probe)
+        self._update_panels(view)
+        self._update_probe_plot()
+        self._update_stats()
+
+    def _sync_ranges(self, frame: StudioFrame) -> None:
+        if int(self.c.timestep.max) != max(frame.n_future, 1):
+            self.c.timestep.max = max(frame.n_future, 1)
+        h, w = frame.cameras[0].image.shape[:2]
+        if (h, w) != self._image_size:
+            self._image_size = (h, w)
+            self.c.probe_u.max, self.c.probe_v.max = w - 1, h - 1
+
+    def _update_panels(self, view: ViewState) -> None:
+        assert self.frame is not None
+        pred = self.frame.pred_boxes.above(view.score_threshold)
+        for cam in self.frame.cameras:
+            uv = (self.probe.u, self.probe.v) if self.probe is not None and self.probe.camera == cam.name else None
+            self.c.camera_images[cam.name].image = camera_panel(cam, pred, self.frame.gt_boxes if view.show_gt
+                                                                else None, uv)
+
+    def _update_probe_plot(self) -> None:
+        p = self.probe
+        if p is None:
+            return
+        gt = np.zeros_like(p.bins, dtype=np.float64)
+        if p.gt_depth is not None:
+            gt[int(np.argmin(np.abs(p.bins - p.gt_depth)))] = float(p.probabilities.max())
+        self.c.probe_plot.data = (p.bins.astype(np.float64), p.probabilities.astype(np.float64), gt)
+        gt_txt = f"{p.gt_depth:.2f} m" if p.gt_depth is not None else "n/a"
+        self.c.probe_text.content = (f"`{p.camera}` pixel ({p.u:.0f}, {p.v:.0f}) → cell {p.cell}: expected "
+                                     f"**{p.expected_depth:.2f} m**, entropy {p.entropy:.2f} nats, GT {gt_txt}")
+
+    def _update_stats(self) -> None:
+        f = self.frame
+        assert f is not None
+        work = f.counters.get("work", {}) if isinstance(f.counters, dict) else {}
+        timings = " · ".join(f"{k} {v * 1000:.0f} ms" for k, v in f.timings.items())
+        iou = (" · ".join(f"{k} {v:.1f}" for k, v in f.map_iou.items()) if f.map_iou else "no GT")
+        warn = "**⚠ random weights: predictions are meaningless**  \n" if f.random_weights else ""
+        self.c.stats.content = (
+            f"{warn}**{f.scene_name}** sample {f.index_in_scene} · {len(f.pred_boxes.above(self.view_score()))} boxes"
+            f"  \nmap IoU: {iou}  \nthis update: images encoded {work.get('images_encoded', 0)}, decoder runs "
+            f"{work.get('decoder_runs', {})}  \n{timings}")
+
+    def view_score(self) -> float:
+        return float(self.c.score.value)
+
+    def close(self) -> None:
+        self._stop = True
+        self._wake.set()
+
+
+class StudioViser:
+    """The viser server of the studio (loopback by default)."""
+
+    def __init__(self, backend: StudioBackend, host: str = "127.0.0.1", port: int = 8080) -> None:
+        self.backend = backend
+        self.server = viser.ViserServer(host=host, port=port, label="BEVerse Studio", verbose=False)
+        self.server.initial_camera.position = (-28.0, -22.0, 32.0)
+        self.server.initial_camera.look_at = (6.0, 0.0, 0.0)
+        self.server.initial_camera.up = (0.0, 0.0, 1.0)
+        self.server.scene.set_up_direction("+z")
+        self.clients: dict[int, ClientView] = {}
+        self._lock = threading.Lock()
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    def _connect(self, client: viser.ClientHandle) -> None:
+        view = ClientView(client, self.backend)
+        with self._lock:
+            self.clients[client.client_id] = view
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            view = self.clients.pop(client.client_id, None)
+        if view is not None:
+            view.close()
+
+    def stop(self) -> None:
+        with self._lock:
+            views = list(self.clients.values())
+            self.clients.clear()
+        for v in views:
+            v.close()
+        self.server.stop()
