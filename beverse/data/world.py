@@ -1,0 +1,1154 @@
+"""Procedural synthetic driving world: road network, map elements, buildings and agents.
+
+Frames and units
+* Global frame = map frame of the location: x east, y north, z up, metres, origin at the map's south-west corner
+  (all coordinates are positive, as in the nuScenes map expansion). The ground is the plane z = 0.
+* Headings / yaws are radians, counter-clockwise from +x. An agent's length axis points along its heading.
+* Time: the scene starts at t = 0 s; keyframes are 0.5 s apart (2 Hz).
+
+The world is a closed Manhattan grid of two-way roads (right-hand traffic). A road has 1 or 2 lanes per direction
+(3.5 m), a parking strip (3 m) along each curb and a 4 m sidewalk behind the curb. Grid crossings are
+intersections (T-junctions and corners on the outer ring); every arm has a zebra crossing just outside the
+intersection. Lane dividers (dashed white) and road dividers (double yellow) stop before the crossings. Blocks hold
+buildings. :func:`build_world` makes this static part from a seed; :func:`simulate_scene` puts agents of all 10
+detection classes and the ego vehicle into it and runs them for the length of one scene.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "LANE_WIDTH", "PARKING_WIDTH", "SIDEWALK_WIDTH", "CROSSING_GAP", "CROSSING_WIDTH", "DASH_LENGTH", "DASH_GAP",
+    "SAMPLE_PERIOD_S", "EGO_SIZE",
+    "Polyline", "Road", "Intersection", "Stretch", "Lane", "Connector", "Crossing", "Divider", "Walkway",
+    "Building", "PedEdge", "World", "AgentTrack", "SceneSim",
+    "build_world", "simulate_scene", "attribute_name", "box_corners",
+]
+
+LANE_WIDTH = 3.5
+PARKING_WIDTH = 3.0
+SIDEWALK_WIDTH = 4.0
+CROSSING_GAP = 1.0
+"""Distance (m) between the intersection box edge and its zebra crossing."""
+CROSSING_WIDTH = 4.0
+"""Extent (m) of a zebra crossing along its road."""
+DIVIDER_MARGIN = 1.0
+"""Dividers stop this far (m) before a crossing."""
+DASH_LENGTH = 3.0
+DASH_GAP = 5.0
+NODE_SPACING = 2.0
+"""Maximum spacing (m) of map line nodes (the devkit's patch queries test line nodes only)."""
+OUTER_MARGIN = 75.0
+"""Band (m) between the outer ring road's curb and the world edge (sidewalk, buildings)."""
+SAMPLE_PERIOD_S = 0.5
+SIM_DT = 0.1
+EGO_SIZE = (1.73, 4.08, 1.56)
+"""Ego vehicle (w, l, h) in metres (it is not annotated, only used by the traffic model)."""
+
+_RIGHT_TURN, _STRAIGHT, _LEFT_TURN = -1, 0, 1
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# geometry helpers
+
+
+def _unit(yaw: float) -> np.ndarray:
+    return np.array([math.cos(yaw), math.sin(yaw)])
+
+
+def _right_normal(yaw: float) -> np.ndarray:
+    """Unit vector pointing to the right of heading ``yaw``."""
+    return np.array([math.sin(yaw), -math.cos(yaw)])
+
+
+def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _densify(a: np.ndarray, b: np.ndarray, spacing: float) -> np.ndarray:
+    """Points from a to b (both included) at most ``spacing`` apart, shape (N, 2)."""
+    n = max(int(math.ceil(float(np.hypot(*(b - a))) / spacing)), 1)
+    t = np.linspace(0.0, 1.0, n + 1)[:, None]
+    return a[None] * (1 - t) + b[None] * t
+
+
+def _rect(cx: float, cy: float, half_x: float, half_y: float) -> np.ndarray:
+    """Axis-aligned rectangle as a counter-clockwise (4, 2) ring."""
+    return np.array([[cx - half_x, cy - half_y], [cx + half_x, cy - half_y],
+                     [cx + half_x, cy + half_y], [cx - half_x, cy + half_y]])
+
+
+def _oriented_rect(center: np.ndarray, yaw: float, length: float, width: float) -> np.ndarray:
+    """Counter-clockwise (4, 2) ring of a rectangle with its length along ``yaw``."""
+    f, l = _unit(yaw) * length / 2, _unit(yaw + math.pi / 2) * width / 2
+    return np.stack([center - f - l, center + f - l, center + f + l, center - f + l])
+
+
+def box_corners(center_bottom: np.ndarray, size_wlh: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Corners (N, 8, 3) of boxes given bottom centres (N, 3), sizes (N, 3) as (w, l, h) and yaws (N,).
+
+    Order: front face first (nuScenes ``Box.corners`` order): (+l, +w, top), (+l, -w, top), (+l, -w, bottom),
+    (+l, +w, bottom), then the same at -l.
+    """
+    w, l, h = size_wlh[:, 0:1], size_wlh[:, 1:2], size_wlh[:, 2:3]
+    sx = np.array([1, 1, 1, 1, -1, -1, -1, -1], float)[None]
+    sy = np.array([1, -1, -1, 1, 1, -1, -1, 1], float)[None]
+    sz = np.array([1, 1, 0, 0, 1, 1, 0, 0], float)[None]
+    lx, ly, lz = sx * l / 2, sy * w / 2, sz * h
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    x = center_bottom[:, 0:1] + c * lx - s * ly
+    y = center_bottom[:, 1:2] + s * lx + c * ly
+    z = center_bottom[:, 2:3] + lz
+    return np.stack([x, y, z], -1)
+
+
+class Polyline:
+    """A 2D path (global metres) parametrised by arc length ``s`` with smooth (interpolated) headings."""
+
+    def __init__(self, points: np.ndarray):
+        pts = np.asarray(points, float)
+        keep = np.r_[True, np.hypot(*np.diff(pts, axis=0).T) > 1e-6]
+        pts = pts[keep]
+        if len(pts) < 2:
+            raise ValueError("a polyline needs two distinct points")
+        seg = np.diff(pts, axis=0)
+        seg_len = np.hypot(seg[:, 0], seg[:, 1])
+        self.points = pts
+        self.s = np.r_[0.0, np.cumsum(seg_len)]
+        self.length = float(self.s[-1])
+        seg_yaw = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+        mid_s = (self.s[:-1] + self.s[1:]) / 2
+        self._yaw_s = np.r_[0.0, mid_s, self.length]
+        self._yaw = np.r_[seg_yaw[0], seg_yaw, seg_yaw[-1]]
+
+    def position(self, s: np.ndarray | float) -> np.ndarray:
+        """Points (..., 2) at arc lengths ``s`` (clamped to the path)."""
+        s = np.clip(np.asarray(s, float), 0.0, self.length)
+        return np.stack([np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1])], -1)
+
+    def heading(self, s: np.ndarray | float) -> np.ndarray:
+        """Headings (radians, wrapped to [-pi, pi)) at arc lengths ``s``."""
+        s = np.clip(np.asarray(s, float), 0.0, self.length)
+        return _wrap(np.interp(s, self._yaw_s, self._yaw))
+
+    def curvature(self, s: np.ndarray) -> np.ndarray:
+        """Absolute curvature (1/m) by finite differences of the heading (1 m baseline)."""
+        d = 0.5
+        return np.abs(_wrap(self.heading(s + d) - self.heading(s - d))) / (2 * d)
+
+    def offset(self, distance: float) -> "Polyline":
+        """The path shifted by ``distance`` metres to its right (mitred vertices)."""
+        p = self.points
+        seg = np.diff(p, axis=0)
+        n = np.stack([seg[:, 1], -seg[:, 0]], -1) / np.hypot(seg[:, 0], seg[:, 1])[:, None]
+        vn = np.concatenate([n[:1], n[:-1] + n[1:], n[-1:]])
+        vn /= np.maximum(np.hypot(vn[:, 0], vn[:, 1])[:, None], 1e-9)
+        cos_half = np.concatenate([[1.0], np.sum(n[:-1] * vn[1:-1], 1), [1.0]])
+        return Polyline(p + vn * (distance / np.maximum(cos_half, 0.3))[:, None])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# static world
+
+
+@dataclass(frozen=True)
+class Road:
+    """One straight grid road. ``axis`` 0 runs along x (its centre line is y = offset), 1 along y (x = offset)."""
+
+    index: int
+    axis: int
+    offset: float
+    lanes_per_dir: int
+
+    @property
+    def half_width(self) -> float:
+        """Curb-to-centre-line distance (m)."""
+        return PARKING_WIDTH + self.lanes_per_dir * LANE_WIDTH
+
+
+@dataclass(frozen=True)
+class Intersection:
+    """Grid crossing of vertical road ``i`` and horizontal road ``j``; its box is centre +- (half_x, half_y)."""
+
+    index: int
+    i: int
+    j: int
+    center: np.ndarray
+    half_x: float
+    half_y: float
+    arms: tuple[float, ...]
+    """Headings (radians) of the existing arms, pointing away from the intersection."""
+
+    def edge_distance(self, heading: float) -> float:
+        """Distance from the centre to the box edge along an axis-aligned heading."""
+        return self.half_x if abs(math.cos(heading)) > 0.5 else self.half_y
+
+    @property
+    def polygon(self) -> np.ndarray:
+        return _rect(self.center[0], self.center[1], self.half_x, self.half_y)
+
+
+@dataclass(frozen=True)
+class Stretch:
+    """Road piece between two intersections ``a`` (lower coordinate) and ``b``; ``lo``/``hi`` along the road axis."""
+
+    index: int
+    road: Road
+    a: int
+    b: int
+    lo: float
+    hi: float
+
+    @property
+    def polygon(self) -> np.ndarray:
+        r = self.road
+        c = (self.lo + self.hi) / 2
+        if r.axis == 0:
+            return _rect(c, r.offset, (self.hi - self.lo) / 2, r.half_width)
+        return _rect(r.offset, c, r.half_width, (self.hi - self.lo) / 2)
+
+    def point(self, along: float, lateral: float) -> np.ndarray:
+        """Global point at ``along`` on the road axis and ``lateral`` (m) from the centre line along +y / +x."""
+        if self.road.axis == 0:
+            return np.array([along, self.road.offset + lateral])
+        return np.array([self.road.offset + lateral, along])
+
+    @property
+    def marking_range(self) -> tuple[float, float]:
+        """Axis interval covered by dividers and parking (between the two crossings)."""
+        m = CROSSING_GAP + CROSSING_WIDTH + DIVIDER_MARGIN
+        return self.lo + m, self.hi - m
+
+
+@dataclass(frozen=True)
+class Lane:
+    """A driving lane on a stretch. ``index`` 0 is next to the centre line; ``direction`` +-1 along the road axis."""
+
+    index: int
+    key: str
+    stretch: int
+    direction: int
+    lane_index: int
+    start: np.ndarray
+    end: np.ndarray
+    heading: float
+    from_intersection: int
+    to_intersection: int
+    polygon: np.ndarray
+    lateral: float = 0.0
+    """Signed offset (m) of the centre line from the road centre along the stretch's lateral axis (+y / +x)."""
+    lateral_sign: float = 1.0
+    """+1 if the lane's right side points along the lateral axis, else -1."""
+
+    @property
+    def length(self) -> float:
+        return float(np.hypot(*(self.end - self.start)))
+
+
+@dataclass(frozen=True)
+class Connector:
+    """A path through an intersection from the end of ``from_lane`` to the start of ``to_lane``."""
+
+    index: int
+    key: str
+    from_lane: int
+    to_lane: int
+    intersection: int
+    turn: int
+    """-1 right, 0 straight, +1 left."""
+    points: np.ndarray
+    arcline: dict
+    """The devkit's ``arcline_path_3`` record (start/end pose, shape, radius, segment lengths)."""
+    polygon: np.ndarray
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """Zebra crossing of the arm of ``intersection`` with heading ``heading`` (the arm's road runs along it)."""
+
+    index: int
+    intersection: int
+    stretch: int
+    heading: float
+    polygon: np.ndarray
+
+
+@dataclass(frozen=True)
+class Divider:
+    """A painted divider line: ``kind`` is ``lane`` (dashed white) or ``road`` (double yellow)."""
+
+    index: int
+    kind: str
+    stretch: int
+    points: np.ndarray
+    lateral: float = 0.0
+    """Signed offset (m) from the road centre along the stretch's lateral axis (+y / +x)."""
+
+
+@dataclass(frozen=True)
+class Walkway:
+    """Sidewalk ring: exterior (N, 2) and holes."""
+
+    index: int
+    exterior: np.ndarray
+    holes: tuple[np.ndarray, ...]
+
+
+@dataclass(frozen=True)
+class Building:
+    """Unannotated building box: footprint centre (x, y), size (w, l, h) with l along ``yaw``."""
+
+    center: np.ndarray
+    size: np.ndarray
+    yaw: float
+    style: int
+
+
+@dataclass(frozen=True)
+class PedEdge:
+    """A pedestrian walking edge between sidewalk corner nodes ``a`` and ``b`` (path from a to b)."""
+
+    a: int
+    b: int
+    path: Polyline
+    crossing: bool
+
+
+@dataclass
+class World:
+    """The static world of one map location. Everything is in the global (map) frame, metres."""
+
+    seed: int
+    size: tuple[float, float]
+    roads: list[Road]
+    intersections: list[Intersection]
+    stretches: list[Stretch]
+    lanes: list[Lane]
+    connectors: list[Connector]
+    crossings: list[Crossing]
+    lane_dividers: list[Divider]
+    road_dividers: list[Divider]
+    walkways: list[Walkway]
+    blocks: list[np.ndarray]
+    """Non-road areas enclosed by the network (rings (4, 2)); the drivable area is ``network_rect`` minus these."""
+    network_rect: np.ndarray
+    buildings: list[Building]
+    ped_nodes: np.ndarray
+    ped_edges: list[PedEdge]
+    lane_out: dict[int, list[int]] = field(default_factory=dict)
+    """Lane index -> connector indices leaving its end."""
+
+    def lane_path(self, lane: int) -> np.ndarray:
+        ln = self.lanes[lane]
+        return _densify(ln.start, ln.end, 0.5)
+
+
+def _grid_positions(rng: np.random.Generator, n: int) -> list[float]:
+    pos, cur = [], OUTER_MARGIN + 15.0
+    for _ in range(n):
+        pos.append(cur)
+        cur += float(rng.uniform(85.0, 125.0))
+    return pos
+
+
+def _turn_path(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float) -> tuple[np.ndarray, dict]:
+    """Centre line (N, 2) and arcline record from pose (p0, h0) to (p1, h1) for straight or 90-degree turns.
+
+    A turn is a quarter circle of radius min(forward, lateral offset) plus one straight piece (before the arc if the
+    forward offset is longer, after it otherwise): exactly the devkit's 'LSL' / 'RSR' arcline shapes.
+    """
+    f, r = _unit(h0), _unit(h0 + math.pi / 2)
+    d = p1 - p0
+    a, b = float(d @ f), float(d @ r)
+    if abs(_wrap(h1 - h0)) < 1e-3:
+        pts = _densify(p0, p1, 0.5)
+        arc = {"start_pose": [*p0.tolist(), h0], "end_pose": [*p1.tolist(), h1], "shape": "LSL",
+               "radius": 999.0, "segment_length": [0.0, float(np.hypot(*d)), 0.0]}
+        return pts, arc
+    side = 1.0 if b > 0 else -1.0
+    rad = min(a, abs(b))
+    phi = np.linspace(0.0, math.pi / 2, 25)
+    lead = a - rad if a >= abs(b) else 0.0
+    arc_local = np.stack([lead + rad * np.sin(phi), side * rad * (1 - np.cos(phi))], -1)
+    pieces = []
+    if lead > 1e-6:
+        pieces.append(_densify(np.zeros(2), np.array([lead, 0.0]), 0.5)[:-1])
+    pieces.append(arc_local)
+    tail = abs(b) - rad if abs(b) > a else 0.0
+    if tail > 1e-6:
+        pieces.append(_densify(arc_local[-1], np.array([a, b]), 0.5)[1:])
+    local = np.concatenate(pieces)
+    pts = p0[None] + local[:, :1] * f[None] + local[:, 1:] * r[None]
+    arc_len = rad * math.pi / 2
+    lengths = [0.0, lead, arc_len] if lead > 0 else [arc_len, tail, 0.0]
+    arc = {"start_pose": [*p0.tolist(), h0], "end_pose": [*p1.tolist(), float(_wrap(h1))],
+           "shape": "LSL" if side > 0 else "RSR", "radius": float(rad), "segment_length": [float(x) for x in lengths]}
+    return pts, arc
+
+
+def _buffer_path(points: np.ndarray, width: float) -> np.ndarray:
+    """Polygon ring around a path (left side forward, right side back)."""
+    line = Polyline(points)
+    left, right = line.offset(-width / 2).points, line.offset(width / 2).points
+    return np.concatenate([right, left[::-1]])
+
+
+def build_world(seed: int, n_roads_x: int = 4, n_roads_y: int = 4) -> World:
+    """Build the static world (roads, map elements, buildings, pedestrian graph) from a seed.
+
+    ``n_roads_x`` vertical roads (along y) and ``n_roads_y`` horizontal roads, 85-125 m apart.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x57A71C]))
+    xs, ys = _grid_positions(rng, n_roads_x), _grid_positions(rng, n_roads_y)
+    roads: list[Road] = []
+    for x in xs:
+        roads.append(Road(len(roads), 1, x, int(rng.integers(1, 3))))
+    for y in ys:
+        roads.append(Road(len(roads), 0, y, int(rng.integers(1, 3))))
+    vroads, hroads = roads[:n_roads_x], roads[n_roads_x:]
+    size = (xs[-1] + vroads[-1].half_width + OUTER_MARGIN, ys[-1] + hroads[-1].half_width + OUTER_MARGIN)
+
+    inter_idx: dict[tuple[int, int], int] = {}
+    intersections: list[Intersection] = []
+    for j, hr in enumerate(hroads):
+        for i, vr in enumerate(vroads):
+            arms = []
+            if i < n_roads_x - 1:
+                arms.append(0.0)
+            if j < n_roads_y - 1:
+                arms.append(math.pi / 2)
+            if i > 0:
+                arms.append(math.pi)
+            if j > 0:
+                arms.append(-math.pi / 2)
+            inter_idx[(i, j)] = len(intersections)
+            intersections.append(Intersection(len(intersections), i, j, np.array([vr.offset, hr.offset]),
+                                              vr.half_width, hr.half_width, tuple(arms)))
+
+    stretches: list[Stretch] = []
+    for j, hr in enumerate(hroads):
+        for i in range(n_roads_x - 1):
+            a, b = inter_idx[(i, j)], inter_idx[(i + 1, j)]
+            stretches.append(Stretch(len(stretches), hr, a, b, xs[i] + vroads[i].half_width,
+                                     xs[i + 1] - vroads[i + 1].half_width))
+    for i, vr in enumerate(vroads):
+        for j in range(n_roads_y - 1):
+            a, b = inter_idx[(i, j)], inter_idx[(i, j + 1)]
+            stretches.append(Stretch(len(stretches), vr, a, b, ys[j] + hroads[j].half_width,
+                                     ys[j + 1] - hroads[j + 1].half_width))
+
+    lanes: list[Lane] = []
+    lane_dividers: list[Divider] = []
+    road_dividers: list[Divider] = []
+    crossings: list[Crossing] = []
+    for st in stretches:
+        r = st.road
+        base_yaw = 0.0 if r.axis == 0 else math.pi / 2
+        for direction in (1, -1):
+            yaw = base_yaw if direction > 0 else float(_wrap(base_yaw + math.pi))
+            rn = _right_normal(yaw)
+            lateral_sign = float(rn[1] if r.axis == 0 else rn[0])  # lateral axis: +y for axis 0, +x for axis 1
+            a_end, b_end = (st.lo, st.hi) if direction > 0 else (st.hi, st.lo)
+            for k in range(r.lanes_per_dir):
+                lat = lateral_sign * (k + 0.5) * LANE_WIDTH
+                start, end = st.point(a_end, lat), st.point(b_end, lat)
+                poly = _oriented_rect((start + end) / 2, yaw, float(np.hypot(*(end - start))), LANE_WIDTH)
+                key = f"lane:{st.index}:{'+' if direction > 0 else '-'}:{k}"
+                lanes.append(Lane(len(lanes), key, st.index, direction, k, start, end, yaw,
+                                  st.a if direction > 0 else st.b, st.b if direction > 0 else st.a, poly,
+                                  lat, lateral_sign))
+            m0, m1 = st.marking_range
+            for k in range(1, r.lanes_per_dir):
+                lat = lateral_sign * k * LANE_WIDTH
+                pts = _densify(st.point(m0, lat), st.point(m1, lat), NODE_SPACING)
+                lane_dividers.append(Divider(len(lane_dividers), "lane", st.index, pts if direction > 0 else pts[::-1],
+                                             lat))
+        m0, m1 = st.marking_range
+        road_dividers.append(Divider(len(road_dividers), "road", st.index,
+                                     _densify(st.point(m0, 0.0), st.point(m1, 0.0), NODE_SPACING)))
+        for end, inter in ((st.lo, st.a), (st.hi, st.b)):
+            sign = 1.0 if end == st.lo else -1.0
+            c = end + sign * (CROSSING_GAP + CROSSING_WIDTH / 2)
+            center = st.point(c, 0.0)
+            heading = base_yaw if sign > 0 else float(_wrap(base_yaw + math.pi))
+            crossings.append(Crossing(len(crossings), inter, st.index, heading,
+                                      _oriented_rect(center, base_yaw, CROSSING_WIDTH, 2 * r.half_width)))
+
+    # connectors: straight from any lane, right turns from the rightmost lane, left turns from the leftmost one
+    out_lanes: dict[tuple[int, int], list[Lane]] = {}
+    for ln in lanes:
+        arm = int(round(ln.heading / (math.pi / 2))) % 4
+        out_lanes.setdefault((ln.from_intersection, arm), []).append(ln)
+    connectors: list[Connector] = []
+    lane_out: dict[int, list[int]] = {ln.index: [] for ln in lanes}
+    for ln in lanes:
+        inter = ln.to_intersection
+        n = len(out_lanes.get((inter, int(round(ln.heading / (math.pi / 2))) % 4), [])) or 1
+        moves = []
+        for turn in (_STRAIGHT, _RIGHT_TURN, _LEFT_TURN):
+            arm = (int(round(ln.heading / (math.pi / 2))) + turn) % 4
+            targets = out_lanes.get((inter, arm))
+            if not targets:
+                continue
+            moves.append((turn, targets))
+        rules = []
+        for turn, targets in moves:
+            by_index = {t.lane_index: t for t in targets}
+            if turn == _STRAIGHT and ln.lane_index in by_index:
+                rules.append((turn, by_index[ln.lane_index]))
+            elif turn == _RIGHT_TURN and ln.lane_index == n - 1:
+                rules.append((turn, by_index[max(by_index)]))
+            elif turn == _LEFT_TURN and ln.lane_index == 0:
+                rules.append((turn, by_index[0]))
+        if not rules:  # e.g. inner lane at an outer-ring corner: allow the turn anyway
+            rules = [(turn, min(t, key=lambda x: abs(x.lane_index - ln.lane_index))) for turn, t in moves]
+        for turn, target in rules:
+            pts, arc = _turn_path(ln.end, ln.heading, target.start, target.heading)
+            key = f"connector:{ln.index}:{target.index}"
+            connectors.append(Connector(len(connectors), key, ln.index, target.index, inter, turn, pts, arc,
+                                        _buffer_path(pts, LANE_WIDTH)))
+            lane_out[ln.index].append(len(connectors) - 1)
+
+    # blocks (areas enclosed by roads), walkways, buildings
+    x_edges = [(vr.offset - vr.half_width, vr.offset + vr.half_width) for vr in vroads]
+    y_edges = [(hr.offset - hr.half_width, hr.offset + hr.half_width) for hr in hroads]
+    network_rect = np.array([[x_edges[0][0], y_edges[0][0]], [x_edges[-1][1], y_edges[0][0]],
+                             [x_edges[-1][1], y_edges[-1][1]], [x_edges[0][0], y_edges[-1][1]]])
+    blocks, walkways, buildings = [], [], []
+    for j in range(n_roads_y - 1):
+        for i in range(n_roads_x - 1):
+            x0, x1, y0, y1 = x_edges[i][1], x_edges[i + 1][0], y_edges[j][1], y_edges[j + 1][0]
+            block = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+            blocks.append(block)
+            sw = SIDEWALK_WIDTH
+            inner = np.array([[x0 + sw, y0 + sw], [x1 - sw, y0 + sw], [x1 - sw, y1 - sw], [x0 + sw, y1 - sw]])
+            walkways.append(Walkway(len(walkways), block, (inner[::-1],)))
+            buildings += _block_buildings(rng, x0 + sw, y0 + sw, x1 - sw, y1 - sw)
+    ox0, oy0 = network_rect[0]
+    ox1, oy1 = network_rect[2]
+    sw = SIDEWALK_WIDTH
+    outer = np.array([[ox0 - sw, oy0 - sw], [ox1 + sw, oy0 - sw], [ox1 + sw, oy1 + sw], [ox0 - sw, oy1 + sw]])
+    walkways.append(Walkway(len(walkways), outer, (network_rect[::-1].copy(),)))
+    buildings += _outer_buildings(rng, ox0 - sw, oy0 - sw, ox1 + sw, oy1 + sw, size)
+
+    ped_nodes, ped_edges = _pedestrian_graph(intersections, inter_idx, n_roads_x, n_roads_y)
+    return World(seed, size, roads, intersections, stretches, lanes, connectors, crossings, lane_dividers,
+                 road_dividers, walkways, blocks, network_rect, buildings, ped_nodes, ped_edges, lane_out)
+
+
+def _lots(rng: np.random.Generator, lo: float, hi: float, min_len: float, max_len: float) -> list[tuple[float, float]]:
+    cuts, cur = [], lo
+    while hi - cur > min_len:
+        n = min(float(rng.uniform(min_len, max_len)), hi - cur)
+        if hi - (cur + n) < min_len:
+            n = hi - cur
+        cuts.append((cur, cur + n))
+        cur += n
+    return cuts
+
+
+def _building(rng: np.random.Generator, x0: float, y0: float, x1: float, y1: float) -> Building | None:
+    """A building filling the lot minus random gaps; None for an empty lot (plaza / lawn)."""
+    if rng.random() < 0.12:
+        return None
+    gx0, gx1, gy0, gy1 = rng.uniform(0.5, 2.5, 4)
+    bx0, bx1, by0, by1 = x0 + gx0, x1 - gx1, y0 + gy0, y1 - gy1
+    if bx1 - bx0 < 4 or by1 - by0 < 4:
+        return None
+    h = float(rng.choice([rng.uniform(6, 14), rng.uniform(12, 32)]))
+    return Building(np.array([(bx0 + bx1) / 2, (by0 + by1) / 2]), np.array([by1 - by0, bx1 - bx0, h]), 0.0,
+                    int(rng.integers(0, 8)))
+
+
+def _block_buildings(rng: np.random.Generator, x0: float, y0: float, x1: float, y1: float) -> list[Building]:
+    """Buildings of an inner block (interior rectangle inside the sidewalk): one or two rows of lots."""
+    out = []
+    setback = float(rng.uniform(0.5, 3.0))
+    x0, y0, x1, y1 = x0 + setback, y0 + setback, x1 - setback, y1 - setback
+    rows = [(y0, y1)] if y1 - y0 < 45 else [(y0, (y0 + y1) / 2), ((y0 + y1) / 2, y1)]
+    for ry0, ry1 in rows:
+        for lx0, lx1 in _lots(rng, x0, x1, 14.0, 34.0):
+            b = _building(rng, lx0, ry0, lx1, ry1)
+            if b is not None:
+                out.append(b)
+    return out
+
+
+def _outer_buildings(rng: np.random.Generator, x0: float, y0: float, x1: float, y1: float,
+                     size: tuple[float, float]) -> list[Building]:
+    """A row of buildings facing the outer sidewalk ring on each side (corners left open)."""
+    out = []
+    depth_lo, depth_hi = 12.0, 26.0
+    for side in range(4):
+        setback = float(rng.uniform(1.0, 4.0))
+        depth = float(rng.uniform(depth_lo, depth_hi))
+        if side in (0, 1):  # south / north rows along x
+            lo, hi = x0, x1
+        else:
+            lo, hi = y0, y1
+        for a, b in _lots(rng, lo, hi, 14.0, 30.0):
+            if side == 0:
+                bb = _building(rng, a, y0 - setback - depth, b, y0 - setback)
+            elif side == 1:
+                bb = _building(rng, a, y1 + setback, b, y1 + setback + depth)
+            elif side == 2:
+                bb = _building(rng, x0 - setback - depth, a, x0 - setback, b)
+            else:
+                bb = _building(rng, x1 + setback, a, x1 + setback + depth, b)
+            if bb is not None:
+                out.append(bb)
+    return out
+
+
+def _pedestrian_graph(intersections: list[Intersection], inter_idx: dict[tuple[int, int], int],
+                      nx: int, ny: int) -> tuple[np.ndarray, list[PedEdge]]:
+    """Sidewalk corner nodes (4 per intersection, on the sidewalk centre line) and walking edges.
+
+    Edges: along block sides between neighbouring intersections, around each intersection corner to corner (through
+    the zebra where the arm exists, plain sidewalk where it does not). Both directions are listed.
+    """
+    half_sw = SIDEWALK_WIDTH / 2
+    signs = [(1, 1), (-1, 1), (-1, -1), (1, -1)]  # NE, NW, SW, SE
+    nodes, node_id = [], {}
+    for it in intersections:
+        for sx, sy in signs:
+            node_id[(it.index, sx, sy)] = len(nodes)
+            nodes.append(it.center + np.array([sx * (it.half_x + half_sw), sy * (it.half_y + half_sw)]))
+    nodes_arr = np.array(nodes)
+    edges: list[PedEdge] = []
+
+    def add(a: int, b: int, pts: np.ndarray, crossing: bool) -> None:
+        edges.append(PedEdge(a, b, Polyline(pts), crossing))
+        edges.append(PedEdge(b, a, Polyline(pts[::-1]), crossing))
+
+    for it in intersections:
+        c, hx, hy = it.center, it.half_x, it.half_y
+        for heading, (s_from, s_to) in ((0.0, ((1, 1), (1, -1))), (math.pi, ((-1, 1), (-1, -1))),
+                                        (math.pi / 2, ((1, 1), (-1, 1))), (-math.pi / 2, ((1, -1), (-1, -1)))):
+            a, b = node_id[(it.index,) + s_from], node_id[(it.index,) + s_to]
+            has_arm = any(abs(_wrap(heading - arm)) < 1e-6 for arm in it.arms)
+            if not has_arm:
+                add(a, b, np.stack([nodes_arr[a], nodes_arr[b]]), False)
+                continue
+            # walk along the sidewalk to the zebra centre line, cross, walk back to the other corner
+            d = it.edge_distance(heading) + CROSSING_GAP + CROSSING_WIDTH / 2
+            f = _unit(heading)
+            pa, pb = nodes_arr[a], nodes_arr[b]
+            ca = c + f * d + (pa - c - f * ((pa - c) @ f))
+            cb = c + f * d + (pb - c - f * ((pb - c) @ f))
+            add(a, b, np.stack([pa, ca, cb, pb]), True)
+        i, j = it.i, it.j
+        if i + 1 < nx:
+            nb = inter_idx[(i + 1, j)]
+            for sy in (1, -1):
+                a, b = node_id[(it.index, 1, sy)], node_id[(nb, -1, sy)]
+                add(a, b, np.stack([nodes_arr[a], nodes_arr[b]]), False)
+        if j + 1 < ny:
+            nb = inter_idx[(i, j + 1)]
+            for sx in (1, -1):
+                a, b = node_id[(it.index, sx, 1)], node_id[(nb, sx, -1)]
+                add(a, b, np.stack([nodes_arr[a], nodes_arr[b]]), False)
+    return nodes_arr, edges
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# agents
+
+_VEHICLE_SIZES: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    # nuScenes category -> (mean (w, l, h), std)
+    "vehicle.car": ((1.95, 4.6, 1.72), (0.1, 0.35, 0.15)),
+    "vehicle.truck": ((2.5, 7.0, 2.9), (0.12, 1.2, 0.35)),
+    "vehicle.bus.rigid": ((2.95, 11.2, 3.4), (0.06, 0.9, 0.15)),
+    "vehicle.trailer": ((2.9, 12.0, 3.8), (0.08, 1.3, 0.2)),
+    "vehicle.construction": ((2.8, 6.4, 3.2), (0.2, 0.8, 0.3)),
+    "vehicle.motorcycle": ((0.8, 2.1, 1.5), (0.06, 0.12, 0.08)),
+    "vehicle.bicycle": ((0.62, 1.75, 1.7), (0.05, 0.08, 0.08)),
+    "human.pedestrian.adult": ((0.66, 0.72, 1.75), (0.07, 0.08, 0.09)),
+    "human.pedestrian.child": ((0.5, 0.5, 1.25), (0.05, 0.05, 0.1)),
+    "human.pedestrian.construction_worker": ((0.7, 0.75, 1.78), (0.06, 0.06, 0.07)),
+    "movable_object.trafficcone": ((0.41, 0.41, 0.95), (0.04, 0.04, 0.1)),
+    "movable_object.barrier": ((2.5, 0.55, 1.0), (0.2, 0.05, 0.06)),
+}
+_RIDERLESS_HEIGHT = {"vehicle.bicycle": 1.1, "vehicle.motorcycle": 1.2}
+
+_CYCLES = ("vehicle.bicycle", "vehicle.motorcycle")
+_PEDESTRIANS = ("human.pedestrian.adult", "human.pedestrian.child", "human.pedestrian.construction_worker")
+_VEHICLES = ("vehicle.car", "vehicle.truck", "vehicle.bus.rigid", "vehicle.trailer", "vehicle.construction")
+
+_MOVING_MIX = (("vehicle.car", 0.62, (7.0, 12.0)), ("vehicle.truck", 0.1, (6.0, 10.0)),
+               ("vehicle.bus.rigid", 0.12, (5.5, 9.0)), ("vehicle.motorcycle", 0.07, (7.0, 12.0)),
+               ("vehicle.bicycle", 0.09, (3.5, 6.0)))
+_PARKED_MIX = (("vehicle.car", 0.76), ("vehicle.truck", 0.1), ("vehicle.trailer", 0.05),
+               ("vehicle.bus.rigid", 0.04), ("vehicle.motorcycle", 0.05))
+
+
+@dataclass
+class AgentTrack:
+    """One agent over a scene: states per keyframe in the global frame.
+
+    ``states[k] = (x, y, yaw, speed)`` (metres, radians, m/s) at keyframe k; the box's bottom is on the ground, so
+    its annotation centre is (x, y, h/2). ``mode`` is ``moving`` (follows a path, may stop), ``parked`` (parked
+    vehicle / cycle), ``standing`` (pedestrian) or ``static`` (cones, barriers).
+    """
+
+    key: str
+    category: str
+    size: np.ndarray
+    mode: str
+    states: np.ndarray
+    has_rider: bool = False
+    style: int = 0
+
+
+@dataclass
+class SceneSim:
+    """One simulated scene: ego poses (n, 3) = (x, y, yaw) per keyframe and the agent tracks."""
+
+    index: int
+    ego: np.ndarray
+    agents: list[AgentTrack]
+    bounds: tuple[float, float, float, float]
+    """(x0, y0, x1, y1) of the region the scene's agents live in (global metres)."""
+
+
+def attribute_name(track: AgentTrack, k: int) -> str | None:
+    """The nuScenes attribute of a track at keyframe ``k`` (None for cones and barriers)."""
+    speed = float(track.states[k, 3])
+    if track.category in _CYCLES:
+        return "cycle.with_rider" if track.has_rider else "cycle.without_rider"
+    if track.category.startswith("human.pedestrian"):
+        return "pedestrian.moving" if speed > 0.3 else "pedestrian.standing"
+    if track.category.startswith("vehicle."):
+        if speed > 0.5:
+            return "vehicle.moving"
+        return "vehicle.parked" if track.mode == "parked" else "vehicle.stopped"
+    return None
+
+
+def _sample_size(rng: np.random.Generator, category: str, has_rider: bool = True) -> np.ndarray:
+    mean, std = _VEHICLE_SIZES[category]
+    size = np.array(mean) + rng.normal(0, 1, 3) * np.array(std) * 0.7
+    size = np.maximum(size, np.array(mean) * 0.7)
+    if category in _RIDERLESS_HEIGHT and not has_rider:
+        size[2] = _RIDERLESS_HEIGHT[category]
+    return np.round(size, 3)
+
+
+def _choose(rng: np.random.Generator, mix: tuple) -> tuple:
+    p = np.array([m[1] for m in mix])
+    return mix[int(rng.choice(len(mix), p=p / p.sum()))]
+
+
+Junction = tuple[float, float, int, tuple[int, int, int]]
+"""A route's passage through an intersection: (s entry, s exit, intersection index, (road, direction, turn))."""
+
+
+def _compatible(a: tuple[int, int, int], b: tuple[int, int, int]) -> bool:
+    """Can two vehicles use an intersection at once? Same approach, or opposite approaches without left turns."""
+    if a[0] != b[0]:
+        return False
+    return a[1] == b[1] or (a[2] != _LEFT_TURN and b[2] != _LEFT_TURN)
+
+
+class _RouteBuilder:
+    """Random walks on the lane graph (lanes joined by intersection connectors)."""
+
+    def __init__(self, world: World):
+        self.world = world
+
+    def route(self, rng: np.random.Generator, lane: int, start_s: float, length: float,
+              straight_or_right: bool = False) -> tuple[Polyline, float, list[Junction]]:
+        """Path from ``start_s`` on ``lane`` that is at least ``length`` metres long.
+
+        Returns (path starting at the lane start, start offset ``start_s``, the intersections passed)."""
+        w = self.world
+        pieces = [w.lane_path(lane)]
+        s_end = w.lanes[lane].length
+        cur = lane
+        junctions: list[Junction] = []
+        while s_end - start_s < length + 5.0:
+            options = [w.connectors[c] for c in w.lane_out[cur]]
+            if straight_or_right:
+                options = [c for c in options if c.turn != _LEFT_TURN] or options
+            weights = np.array([2.0 if c.turn == _STRAIGHT else 1.0 for c in options])
+            con = options[int(rng.choice(len(options), p=weights / weights.sum()))]
+            pieces.append(con.points[1:])
+            con_len = Polyline(con.points).length
+            ln = w.lanes[cur]
+            road = w.stretches[ln.stretch].road.index
+            junctions.append((s_end, s_end + con_len, con.intersection, (road, ln.direction, con.turn)))
+            cur = con.to_lane
+            pieces.append(w.lane_path(cur)[1:])
+            s_end += con_len + w.lanes[cur].length
+        return Polyline(np.concatenate(pieces)), start_s, junctions
+
+
+@dataclass
+class _Mover:
+    """A path follower. Pedestrians (``is_pedestrian``) yield to vehicles only and keep a smaller gap."""
+
+    path: Polyline
+    s: float
+    v: float
+    v_des: float
+    half_width: float
+    half_length: float
+    is_pedestrian: bool
+    junctions: list[Junction] = field(default_factory=list)
+    v_limit: np.ndarray | None = None  # per metre of path: curvature + braking limited speed
+
+    @property
+    def standstill_gap(self) -> float:
+        return 0.4 if self.is_pedestrian else 2.0
+
+    @property
+    def headway(self) -> float:
+        return 0.8 if self.is_pedestrian else 1.5
+
+
+def _speed_limits(path: Polyline, v_des: float, a_lat: float = 2.2, decel: float = 2.0) -> np.ndarray:
+    s = np.arange(0.0, path.length + 1.0, 1.0)
+    v = np.minimum(v_des, np.sqrt(a_lat / np.maximum(path.curvature(s), 1e-4)))
+    for i in range(len(v) - 2, -1, -1):
+        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * decel * 1.0))
+    return v
+
+
+_N_DISCS = 5
+_CLEARANCE = 0.5
+_STOP_BEFORE_JUNCTION = CROSSING_GAP + CROSSING_WIDTH + 1.0
+"""Vehicles waiting for an intersection stop this far (m) before its box, i.e. before the zebra."""
+
+
+def _simulate(movers: list[_Mover], n_samples: int) -> np.ndarray:
+    """Run path followers with a simple yield rule; returns states (n_movers, n_samples, 4) = x, y, yaw, speed.
+
+    Every 0.1 s each mover looks at its own path over the next ``2 m + headway * v`` and brakes for any other mover
+    (vehicles: everybody; pedestrians: vehicles and pedestrians walking the same way) whose footprint (5 discs along
+    its length) comes within the two half widths + a clearance of that path. When two movers block each other, the
+    one listed first goes (pedestrians are listed first, then the ego, then the other vehicles). Vehicles claim an
+    intersection shortly before reaching it; while conflicting vehicles (another road, or a left turn against
+    oncoming traffic) hold it, they wait before the zebra crossing.
+    """
+    n = len(movers)
+    steps_per_sample = int(round(SAMPLE_PERIOD_S / SIM_DT))
+    out = np.zeros((n, n_samples, 4))
+    look_t = np.linspace(0.0, 1.0, 9)[1:]
+    for m in movers:
+        m.v_limit = _speed_limits(m.path, m.v_des)
+    half_w = np.array([m.half_width for m in movers])
+    half_l = np.array([m.half_length for m in movers])
+    is_vehicle = np.array([not m.is_pedestrian for m in movers])
+    disc_t = np.linspace(-1.0, 1.0, _N_DISCS)[None, :, None]
+    claims: dict[int, dict[int, tuple[int, int, int]]] = {}
+    for step in range((n_samples - 1) * steps_per_sample + 1):
+        pos = np.stack([m.path.position(m.s) for m in movers])
+        yaw = np.array([float(m.path.heading(m.s)) for m in movers])
+        if step % steps_per_sample == 0:
+            out[:, step // steps_per_sample] = np.column_stack([pos, yaw, [m.v for m in movers]])
+        f = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+        discs = pos[:, None] + disc_t * np.maximum(half_l - half_w, 0.0)[:, None, None] * f[:, None]  # (n, D, 2)
+        gaps = np.full((n, n), np.inf)
+        wait_gap = np.full(n, np.inf)
+        centre_d = np.hypot(pos[:, None, 0] - pos[None, :, 0], pos[:, None, 1] - pos[None, :, 1])
+        for i, m in enumerate(movers):
+            look = m.half_length + 2.0 + m.headway * m.v + m.standstill_gap
+            near = centre_d[i] < look + m.half_length + half_l + _CLEARANCE + 1.0
+            near[i] = False
+            if m.is_pedestrian:  # vehicles and pedestrians walking the same way
+                near &= is_vehicle | (np.cos(yaw - yaw[i]) > 0.5)
+            cand = np.nonzero(near)[0]
+            if len(cand) == 0:
+                continue
+            ahead_s = m.s + m.half_length * 0.5 + look_t * look
+            ahead = m.path.position(ahead_s)  # (8, 2)
+            diff = discs[cand][:, :, None] - ahead[None, None]  # (c, D, 8, 2)
+            clearance = np.where(is_vehicle[cand], _CLEARANCE, 0.1) if m.is_pedestrian else _CLEARANCE
+            reach = half_w[i] + half_w[cand] + clearance
+            any_hit = ((diff ** 2).sum(-1) < (reach ** 2)[:, None, None]).any(axis=1)  # (c, 8)
+            for row in np.nonzero(any_hit.any(axis=1))[0]:
+                gaps[i, cand[row]] = ahead_s[int(np.argmax(any_hit[row]))] - m.s - m.half_length
+        # intersections: vehicles claim a junction before entering it; claims from another approach make them wait
+        for i, m in enumerate(movers):
+            for s_in, s_out, inter, approach in m.junctions:
+                if m.s - m.half_length > s_out:
+                    claims.get(inter, {}).pop(i, None)
+                    continue
+                to_entry = s_in - _STOP_BEFORE_JUNCTION - (m.s + m.half_length)
+                if i in claims.get(inter, {}):
+                    break
+                if to_entry > m.v * m.v / 6.0 + 4.0:
+                    break
+                holders = claims.setdefault(inter, {})
+                if all(_compatible(a, approach) for a in holders.values()):
+                    holders[i] = approach
+                else:
+                    wait_gap[i] = max(to_entry, 0.0) + m.standstill_gap * 0.5
+                break
+        # mutual blocking: the mover listed first has priority
+        ii, jj = np.nonzero(np.isfinite(gaps) & np.isfinite(gaps.T))
+        for i, j in zip(ii, jj):
+            if i < j:
+                gaps[i, j] = np.inf
+        for i, m in enumerate(movers):
+            target = min(m.v_des, float(np.interp(m.s, np.arange(len(m.v_limit)), m.v_limit)))
+            g = min(float(np.min(gaps[i])), float(wait_gap[i]))
+            if np.isfinite(g):
+                target = min(target, max(0.0, (g - m.standstill_gap) / m.headway))
+            accel = (1.0 if m.is_pedestrian else 1.8) if target > m.v else -7.0
+            nv = m.v + accel * SIM_DT
+            m.v = max(0.0, min(nv, target) if accel > 0 else max(nv, target))
+            if np.isfinite(g) and g < m.standstill_gap * 0.5:
+                m.v = 0.0
+            m.s += m.v * SIM_DT
+    return out
+
+
+def _near(points: np.ndarray, bounds: tuple[float, float, float, float]) -> np.ndarray:
+    x0, y0, x1, y1 = bounds
+    return (points[..., 0] >= x0) & (points[..., 0] <= x1) & (points[..., 1] >= y0) & (points[..., 1] <= y1)
+
+
+def _static_states(n: int, x: float, y: float, yaw: float) -> np.ndarray:
+    return np.tile(np.array([x, y, yaw, 0.0]), (n, 1))
+
+
+def simulate_scene(world: World, scene_index: int, n_samples: int, seed: int) -> SceneSim:
+    """Place the ego and agents of all 10 detection classes near a random ego route and simulate ``n_samples``
+    keyframes at 2 Hz. Deterministic in (world, scene_index, n_samples, seed)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5CE7E, scene_index]))
+    routes = _RouteBuilder(world)
+    duration = (n_samples - 1) * SAMPLE_PERIOD_S
+    # ego: start on a lane, away from the world's outer corners
+    cx, cy = world.size[0] / 2, world.size[1] / 2
+    centre_d = np.array([np.hypot(*(ln.start - (cx, cy))) for ln in world.lanes])
+    candidates = np.nonzero(centre_d < np.percentile(centre_d, 70))[0]
+    ego_lane = int(rng.choice(candidates))
+    ego_v = float(rng.uniform(7.0, 10.0))
+    ego_path, ego_s0, ego_junctions = routes.route(rng, ego_lane, float(rng.uniform(0.0, 0.6) * world.lanes[ego_lane].length),
+                                    ego_v * duration + 40.0)
+    pts = ego_path.points
+    margin = 110.0
+    bounds = (max(float(pts[:, 0].min()) - margin, 0.0), max(float(pts[:, 1].min()) - margin, 0.0),
+              min(float(pts[:, 0].max()) + margin, world.size[0]), min(float(pts[:, 1].max()) + margin, world.size[1]))
+    ego_start = ego_path.position(ego_s0)
+
+    tracks: list[tuple[str, str, np.ndarray, str, bool, int]] = []  # key, category, size, mode, rider, style
+    movers_ped: list[_Mover] = []
+    movers_veh: list[_Mover] = []
+    ped_meta: list[tuple] = []
+    veh_meta: list[tuple] = []
+    static_tracks: list[AgentTrack] = []
+    occupied: list[tuple[np.ndarray, float]] = [(ego_start, 8.0)]  # lanes (moving traffic)
+    kerbside: list[tuple[np.ndarray, float]] = []  # parking strips and sidewalks
+
+    def free(p: np.ndarray, r: float, taken: list[tuple[np.ndarray, float]]) -> bool:
+        return all(np.hypot(*(p - q)) > r + rq for q, rq in taken)
+
+    # moving vehicles on lanes inside the region: about one per 40 m of lane
+    lane_ids = [ln.index for ln in world.lanes if _near(np.stack([ln.start, ln.end]), bounds).any()]
+    lane_len = sum(world.lanes[i].length for i in lane_ids)
+    n_moving = int(lane_len / 40.0)
+    for a in range(n_moving):
+        cat, _, (v0, v1) = _choose(rng, _MOVING_MIX)
+        lane = int(rng.choice(lane_ids))
+        ln = world.lanes[lane]
+        n_lanes = world.stretches[ln.stretch].road.lanes_per_dir
+        if cat in _CYCLES and ln.lane_index != n_lanes - 1:
+            continue
+        s0 = float(rng.uniform(0.0, ln.length))
+        size = _sample_size(rng, cat)
+        p = ln.start + _unit(ln.heading) * s0
+        if not free(p, size[1] / 2 + 3.0, occupied):
+            continue
+        occupied.append((p, size[1] / 2 + 3.0))
+        v_des = float(rng.uniform(v0, v1))
+        path, s_start, junctions = routes.route(rng, lane, s0, v_des * duration + 20.0,
+                                                straight_or_right=cat in _CYCLES)
+        if cat == "vehicle.bicycle":
+            path = path.offset(0.9)
+        movers_veh.append(_Mover(path, s_start, v_des * float(rng.uniform(0.3, 1.0)), v_des, size[0] / 2,
+                                 size[1] / 2, False, junctions))
+        veh_meta.append((f"moving:{a}", cat, size, "moving", True, int(rng.integers(0, 1 << 16))))
+
+    # parked vehicles along the parking strips, construction zones, cones, barriers
+    zone_budget = int(rng.integers(1, 4))
+    for st in world.stretches:
+        r = st.road
+        m0, m1 = st.marking_range
+        for side in (1.0, -1.0):
+            lat = side * (r.half_width - PARKING_WIDTH / 2)
+            a_pt, b_pt = st.point(m0, lat), st.point(m1, lat)
+            if not _near(np.stack([a_pt, b_pt]), bounds).any():
+                continue
+            axis_yaw = 0.0 if r.axis == 0 else math.pi / 2
+            # parked cars face the traffic direction of their side
+            travel_yaw = axis_yaw if (side < 0) == (r.axis == 0) else float(_wrap(axis_yaw + math.pi))
+            cur = m0 + float(rng.uniform(0.0, 6.0))
+            while cur < m1 - 3.0:
+                if zone_budget > 0 and rng.random() < 0.04 and m1 - cur > 30.0:
+                    zone_len = float(rng.uniform(14.0, 24.0))
+                    zone = _construction_zone(rng, st, cur, zone_len, lat, side, travel_yaw, n_samples,
+                                              len(static_tracks))
+                    static_tracks += zone
+                    kerbside += [(z.states[0, :2], float(z.size[1]) / 2) for z in zone]
+                    zone_budget -= 1
+                    cur += zone_len + float(rng.uniform(3.0, 8.0))
+                    continue
+                if rng.random() < 0.35:
+                    cur += float(rng.uniform(4.0, 18.0))
+                    continue
+                cat, _ = _choose(rng, _PARKED_MIX)
+                size = _sample_size(rng, cat, has_rider=False)
+                c = cur + size[1] / 2
+                if c + size[1] / 2 > m1:
+                    break
+                curb_gap = float(rng.uniform(0.1, 0.3))  # parked with the outer side close to the curb
+                p = st.point(c, side * (r.half_width - curb_gap - size[0] / 2))
+                yaw = travel_yaw + float(rng.normal(0, 0.02))
+                if _near(p[None], bounds)[0] and free(p, size[1] / 2, kerbside):
+                    kerbside.append((p, size[1] / 2))
+                    static_tracks.append(AgentTrack(f"parked:{len(static_tracks)}", cat, size, "parked",
+                                                    _static_states(n_samples, p[0], p[1], yaw),
+                                                    False, int(rng.integers(0, 1 << 16))))
+                cur = c + size[1] / 2 + float(rng.uniform(1.0, 3.5))
+            # cone rows and barrier rows on the parking strip
+            if rng.random() < 0.12:
+                static_tracks += _cone_row(rng, st, float(rng.uniform(m0, max(m0, m1 - 15))), lat, n_samples,
+                                           len(static_tracks), axis_yaw, kerbside)
+
+    # parked bicycles on the sidewalk (building side), in small groups
+    for st in world.stretches:
+        if rng.random() > 0.35:
+            continue
+        r = st.road
+        side = float(rng.choice([-1.0, 1.0]))
+        lat = side * (r.half_width + SIDEWALK_WIDTH - 0.45)
+        m0, m1 = st.marking_range
+        c0 = float(rng.uniform(m0, m1 - 12))
+        axis_yaw = 0.0 if r.axis == 0 else math.pi / 2
+        for b in range(int(rng.integers(2, 6))):
+            p = st.point(c0 + b * 2.0, lat)
+            if not _near(p[None], bounds)[0] or not free(p, 1.0, kerbside):
+                continue
+            size = _sample_size(rng, "vehicle.bicycle", has_rider=False)
+            kerbside.append((p, float(size[1]) / 2))
+            static_tracks.append(AgentTrack(f"bike:{len(static_tracks)}", "vehicle.bicycle", size, "parked",
+                                            _static_states(n_samples, p[0], p[1], axis_yaw + float(rng.normal(0, 0.04))),
+                                            False, int(rng.integers(0, 1 << 16))))
+
+    # pedestrians: walking on the sidewalk graph (a third of them starting on a crossing), some standing
+    edges_in = [e for e in world.ped_edges if _near(e.path.points, bounds).any()]
+    sidewalk_len = sum(e.path.length for e in edges_in) / 2
+    n_walk = int(sidewalk_len / 30.0)
+    crossing_edges = [e for e in edges_in if e.crossing]
+    for a in range(n_walk):
+        pool = crossing_edges if (crossing_edges and rng.random() < 0.35) else edges_in
+        edge = pool[int(rng.choice(len(pool)))]
+        cat = "human.pedestrian.child" if rng.random() < 0.12 else "human.pedestrian.adult"
+        size = _sample_size(rng, cat)
+        v = float(rng.uniform(1.0, 1.6))
+        path = _ped_route(rng, world, edge, v * duration + 10.0)
+        offset = float(rng.uniform(0.35, 1.0))  # keep right (standing people are further out)
+        path = path.offset(offset)
+        s0 = float(rng.uniform(0.0, edge.path.length))
+        if not free(path.position(s0), 0.5, kerbside):
+            continue
+        movers_ped.append(_Mover(path, s0, v, v, size[0] / 2, size[1] / 2, True))
+        ped_meta.append((f"walker:{a}", cat, size, "moving", False, int(rng.integers(0, 1 << 16))))
+    for a in range(max(2, n_walk // 4)):
+        edge = edges_in[int(rng.choice(len(edges_in)))]
+        if edge.crossing:
+            continue
+        p = edge.path.position(float(rng.uniform(0.0, edge.path.length)))
+        fwd = _unit(float(edge.path.heading(0.0)))
+        p = p + np.array([-fwd[1], fwd[0]]) * float(rng.choice([-1.7, 1.7]))
+        if not free(p, 0.6, kerbside):
+            continue
+        kerbside.append((p, 0.4))
+        cat = "human.pedestrian.child" if rng.random() < 0.1 else "human.pedestrian.adult"
+        size = _sample_size(rng, cat)
+        static_tracks.append(AgentTrack(f"standing:{a}", cat, size, "standing",
+                                        _static_states(n_samples, p[0], p[1], float(rng.uniform(-np.pi, np.pi))),
+                                        False, int(rng.integers(0, 1 << 16))))
+
+    ego_mover = _Mover(ego_path, ego_s0, ego_v * 0.8, ego_v, EGO_SIZE[0] / 2, EGO_SIZE[1] / 2, False, ego_junctions)
+    movers = movers_ped + [ego_mover] + movers_veh
+    states = _simulate(movers, n_samples)
+    n_ped = len(movers_ped)
+    ego = states[n_ped, :, :3].copy()
+    agents: list[AgentTrack] = []
+    for meta, st_ in zip(ped_meta, states[:n_ped]):
+        agents.append(AgentTrack(meta[0], meta[1], meta[2], meta[3], st_, meta[4], meta[5]))
+    for meta, st_ in zip(veh_meta, states[n_ped + 1:]):
+        agents.append(AgentTrack(meta[0], meta[1], meta[2], meta[3], st_, meta[4], meta[5]))
+    agents += static_tracks
+    return SceneSim(scene_index, ego, agents, bounds)
+
+
+def _ped_route(rng: np.random.Generator, world: World, edge: PedEdge, length: float) -> Polyline:
+    by_start: dict[int, list[PedEdge]] = {}
+    for e in world.ped_edges:
+        by_start.setdefault(e.a, []).append(e)
+    pieces, total, cur = [edge.path.points], edge.path.length, edge
+    while total < length + edge.path.length:
+        options = [e for e in by_start[cur.b] if e.b != cur.a] or by_start[cur.b]
+        cur = options[int(rng.choice(len(options)))]
+        pieces.append(cur.path.points[1:])
+        total += cur.path.length
+    return Polyline(np.concatenate(pieces))
+
+
+def _construction_zone(rng: np.random.Generator, st: Stretch, start: float, length: float, lat: float,
+                       side: float, travel_yaw: float, n: int, k0: int) -> list[AgentTrack]:
+    """Barriers along the lane edge of a parking-strip section, cones at both ends, a construction vehicle and
+    a worker inside."""
+    out: list[AgentTrack] = []
+    axis_yaw = 0.0 if st.road.axis == 0 else math.pi / 2
+    edge_lat = lat - side * (PARKING_WIDTH / 2 - 0.35)
+    size_b = _sample_size(rng, "movable_object.barrier")
+    step = float(size_b[0]) + 0.15
+    for b in range(int(length // step)):
+        p = st.point(start + (b + 0.5) * step, edge_lat)
+        out.append(AgentTrack(f"barrier:{k0 + len(out)}", "movable_object.barrier", size_b.copy(), "static",
+                              _static_states(n, p[0], p[1], axis_yaw + math.pi / 2), False, 0))
+    for c in (start - 1.0, start + length + 1.0):
+        for dl in (0.0, side * 1.2):
+            p = st.point(c, edge_lat + dl)
+            out.append(AgentTrack(f"cone:{k0 + len(out)}", "movable_object.trafficcone",
+                                  _sample_size(rng, "movable_object.trafficcone"), "static",
+                                  _static_states(n, p[0], p[1], float(rng.uniform(-np.pi, np.pi))), False, 0))
+    size_v = _sample_size(rng, "vehicle.construction")
+    if size_v[1] < length - 2.0:
+        p = st.point(start + length / 2, lat + side * 1.55)
+        out.append(AgentTrack(f"construction:{k0 + len(out)}", "vehicle.construction", size_v, "parked",
+                              _static_states(n, p[0], p[1], travel_yaw), False, int(rng.integers(0, 1 << 16))))
+    p = st.point(start + 1.5, lat + side * 0.5)
+    size_w = _sample_size(rng, "human.pedestrian.construction_worker")
+    out.append(AgentTrack(f"worker:{k0 + len(out)}", "human.pedestrian.construction_worker", size_w, "standing",
+                          _static_states(n, p[0], p[1], float(rng.uniform(-np.pi, np.pi))), False, 0))
+    return out
+
+
+def _cone_row(rng: np.random.Generator, st: Stretch, start: float, lat: float, n: int, k0: int, axis_yaw: float,
+              occupied: list) -> list[AgentTrack]:
+    out = []
+    for c in range(int(rng.integers(3, 7))):
+        p = st.point(start + c * 2.5, lat + float(rng.normal(0, 0.1)))
+        if not all(np.hypot(*(p - q)) > 0.5 + rq for q, rq in occupied):
+            continue
+        out.append(AgentTrack(f"cone:{k0 + len(out)}", "movable_object.trafficcone",
+                              _sample_size(rng, "movable_object.trafficcone"), "static",
+                              _static_states(n, p[0], p[1], axis_yaw), False, 0))
+    if rng.random() < 0.5:
+        size_b = _sample_size(rng, "movable_object.barrier")
+        for b in range(int(rng.integers(2, 5))):
+            p = st.point(start + 16.0 + b * (size_b[0] + 0.2), lat)
+            if not all(np.hypot(*(p - q)) > 1.3 + rq for q, rq in occupied):
+                continue
+            out.append(AgentTrack(f"barrier:{k0 + len(out)}", "movable_object.barrier", size_b.copy(), "static",
+                                  _static_states(n, p[0], p[1], axis_yaw + math.pi / 2), False, 0))
+    return out
