@@ -80,6 +80,9 @@ FUTURE_INPUT_KEYS: tuple[str, ...] = (MOTION_SEGMENTATION, INSTANCE_CENTERNESS, 
 # ---------------------------------------------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------------------------------------------
+ALL_SCENES = "all"
+
+
 def apply_prior_init(model: BEVerse) -> None:
     """The init the official configs intend but never apply (spec 11, quirk 20): focal-loss prior bias -2.19 on the
     CenterPoint heatmaps and the motion centerness head. Makes from-scratch training start from sane losses."""
@@ -96,7 +99,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataroot", required=True, help="nuScenes-schema dataroot")
     parser.add_argument("--version", default=None, help="table folder, e.g. v1.0-mini (default: the only v1.0-*)")
     parser.add_argument("--split", default=DEFAULT_SPLIT,
-                        help=f"scene split to train on (v1.0-mini without a {DEFAULT_SPLIT!r} split: {MINI_TRAIN_SPLIT})")
+                        help=f"scene split to train on ('{ALL_SCENES}' = every scene of the dataroot; v1.0-mini "
+                             f"without a {DEFAULT_SPLIT!r} split: {MINI_TRAIN_SPLIT})")
     parser.add_argument("--out", required=True, help="output folder (checkpoints, log.jsonl, config.json)")
     parser.add_argument("--epochs", type=int, default=EPOCHS)
     parser.add_argument("--max-iters", type=int, default=None,
@@ -432,7 +436,8 @@ def build_train_dataset(cfg: BEVerseConfig, args: argparse.Namespace, rank: int 
     version = resolve_version(args.dataroot, args.version)
     seed = args.seed * 1000 + rank
     try:
-        return BEVerseDataset(args.dataroot, version, cfg, args.split, train=True, seed=seed)
+        split = None if args.split == ALL_SCENES else args.split
+        return BEVerseDataset(args.dataroot, version, cfg, split, train=True, seed=seed)
     except DataError:
         # nuScenes-mini has no "train" split: its training scenes are "mini_train"
         if not (args.split == DEFAULT_SPLIT and version.endswith(MINI_SUFFIX)):
