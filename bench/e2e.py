@@ -1,0 +1,257 @@
+"""``beverse bench e2e``: per-stage time of a preset's forward, GFLOPs, streaming vs recompute-all, re-decode.
+
+* **recompute-all**: ``model(batch)``: all S x 6 images through the image-view encoder, lift + splat of every frame,
+  temporal model, multi-task head.
+* **streaming** (what the studio does per new keyframe): the past frames' per-frame BEV maps come from a cache (here:
+  those of the recompute-all run of the same batch); only the new frame's 6 images are encoded, lifted and splatted,
+  then the temporal model and the heads run. Its outputs are checked against recompute-all.
+* **re-decode**: after a grid change of one task (its x range shifted by 5 cells: same cell count as the trained
+  grid), only that task runs again from the cached present BEV (and cached shared feature):
+  ``model.decode(out, grids, tasks=(task,))``. Checked: re-decoding on the unchanged grid reproduces the outputs.
+* **post-processing** (``beverse.postprocess``): CenterPoint decode + NMS, map argmax, motion instances, timed
+  separately; ``frame_s`` is the network only (image encoder .. decoders).
+
+Random weights (eval mode), random images on the nuScenes-like rig of :mod:`beverse.testing`, batch 1, fp32.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import time
+from dataclasses import replace
+from typing import Any, Callable
+
+import torch
+
+from bench.common import machine, peak_rss_mib, print_json, table
+from beverse.config import PRESETS, BEVGrid, get_config
+from beverse.info import count_flops
+from beverse.model.beverse import BEVerse, StageOutputs, camera_geometry
+from beverse.testing import random_batch
+
+try:  # post-processing may not exist in every checkout
+    from beverse.postprocess.detection import decode_detections
+    from beverse.postprocess.motion import motion_postprocess
+    from beverse.postprocess.semantic_map import semantic_indices
+    HAVE_POSTPROCESS = True
+except ImportError:  # pragma: no cover
+    HAVE_POSTPROCESS = False
+
+GOALS = {"frame_s": 0.5, "streaming_speedup": 2.5, "redecode_fraction": 0.10}
+
+
+def shifted_grid(grid: BEVGrid, cells: int = 5) -> BEVGrid:
+    """The same grid with its x range moved by ``cells`` cells (a slider move that keeps the cost)."""
+    d = grid.xbound[2] * cells
+    return replace(grid, xbound=(grid.xbound[0] + d, grid.xbound[1] + d, grid.xbound[2]))
+
+
+def _frame(batch: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]:
+    return {k: batch[k][:, sl] for k in ("imgs", "rots", "trans", "intrins", "post_rots", "post_trans")}
+
+
+def streaming_forward(model: BEVerse, batch: dict[str, Any], past_bev: torch.Tensor) -> StageOutputs:
+    """One new keyframe with the past frames' BEV ``[B, S-1, C, H, W]`` cached (timings per stage in the result)."""
+    out = StageOutputs()
+    t = out.timings
+    new = _frame(batch, slice(-1, None))
+    t0 = time.perf_counter()
+    feats = model.image_view_encoder(new["imgs"])
+    t1 = time.perf_counter()
+    depth, context = model.lift(feats)
+    bev_new = model.splat(depth, context, camera_geometry(new))
+    t2 = time.perf_counter()
+    out.image_features, out.depth, out.context = feats, depth, context
+    out.bev_frames = torch.cat([past_bev, bev_new], dim=1)
+    out.present_bev = model.spatio_temporal(out.bev_frames, batch["future_egomotions"], batch.get("img_is_valid"),
+                                            batch.get("aug_transform"))
+    t3 = time.perf_counter()
+    t.update(image_encoder=t1 - t0, view_transformer=t2 - t1, temporal=t3 - t2)
+    model.decode(out)
+    return out
+
+
+def postprocess(model: BEVerse, outputs: dict[str, Any]) -> dict[str, float]:
+    """Time each task's post-processing (seconds)."""
+    times: dict[str, float] = {}
+    if not HAVE_POSTPROCESS:
+        return times
+    cfg = model.cfg.head
+    if "3dod" in outputs:
+        t0 = time.perf_counter()
+        decode_detections(outputs["3dod"], cfg.det)
+        times["3dod_postprocess"] = time.perf_counter() - t0
+    if "map" in outputs:
+        t0 = time.perf_counter()
+        semantic_indices(outputs["map"])
+        times["map_postprocess"] = time.perf_counter() - t0
+    if "motion" in outputs:
+        t0 = time.perf_counter()
+        motion_postprocess(outputs["motion"])
+        times["motion_postprocess"] = time.perf_counter() - t0
+    return times
+
+
+def max_diff(a: Any, b: Any) -> float:
+    """Largest |a - b| over nested tensors / lists / dicts of equal structure."""
+    if isinstance(a, torch.Tensor):
+        return float((a.double() - b.double()).abs().max()) if a.numel() else 0.0
+    if isinstance(a, dict):
+        return max((max_diff(a[k], b[k]) for k in a), default=0.0)
+    if isinstance(a, (list, tuple)):
+        return max((max_diff(x, y) for x, y in zip(a, b)), default=0.0)
+    return 0.0
+
+
+def redecode(model: BEVerse, base: StageOutputs, task: str, grid: BEVGrid) -> tuple[float, StageOutputs]:
+    """Re-run one task on ``grid`` from the cached present BEV / shared feature; returns (seconds, outputs)."""
+    out = StageOutputs(present_bev=base.present_bev, shared_feature=base.shared_feature,
+                       task_features=dict(base.task_features), outputs=dict(base.outputs), grids=dict(base.grids))
+    t0 = time.perf_counter()
+    model.decode(out, grids={task: grid}, tasks=(task,))
+    return time.perf_counter() - t0, out
+
+
+def _stats(xs: list[float]) -> dict[str, float]:
+    return {"min": min(xs), "median": statistics.median(xs), "reps": len(xs)}
+
+
+def quick_config(name: str):
+    """The preset with about 4x fewer image pixels (smoke tests only; every stage still runs)."""
+    cfg = get_config(name)
+    h, w = cfg.image_encoder.image_size
+    size = (max(32, h // 2 // 32 * 32), max(32, w // 2 // 32 * 32))  # the backbone needs multiples of 32
+    return replace(cfg, name=f"{name}-quick", image_encoder=replace(cfg.image_encoder, image_size=size))
+
+
+def run_preset(name: str, reps: int, warmup: int, quick: bool = False) -> dict[str, Any]:
+    cfg = quick_config(name) if quick else get_config(name)
+    torch.manual_seed(0)
+    model = BEVerse(cfg).eval()
+    batch = random_batch(cfg)
+    if quick:  # smoke test: one rep of a randomly initialised preset, no warm-up
+        warmup = 0
+    full_t: list[dict[str, float]] = []
+    stream_t: list[dict[str, float]] = []
+    full_total, stream_total = [], []
+    ref: StageOutputs | None = None
+    stream: StageOutputs | None = None
+    with torch.inference_mode():
+        for i in range(warmup + reps):
+            t0 = time.perf_counter()
+            full = model(batch)
+            dt_full = time.perf_counter() - t0
+            past = full.bev_frames[:, :-1].clone()  # the cache the studio would hold for the past frames
+            t0 = time.perf_counter()
+            stream = streaming_forward(model, batch, past)
+            dt_stream = time.perf_counter() - t0
+            if ref is None:
+                ref = full
+            if i >= warmup:
+                full_t.append({**full.timings, **postprocess(model, full.outputs)})
+                stream_t.append({**stream.timings, **postprocess(model, stream.outputs)})
+                full_total.append(dt_full)
+                stream_total.append(dt_stream)
+        assert ref is not None and stream is not None
+        # re-decode of each task after a grid change, and the unchanged-grid identity check
+        grids = model.pts_bbox_head.default_grids()
+        redec: dict[str, list[float]] = {t: [] for t in cfg.head.tasks}
+        redec_check: dict[str, float] = {}
+        for task in cfg.head.tasks:
+            new_grid = shifted_grid(grids[task])
+            for _ in range(warmup):
+                redecode(model, stream, task, new_grid)
+            for _ in range(reps):
+                redec[task].append(redecode(model, stream, task, new_grid)[0])
+            _, same = redecode(model, stream, task, grids[task])
+            redec_check[task] = max_diff(same.outputs[task], stream.outputs[task])
+
+    stages = list(dict.fromkeys(k for d in full_t + stream_t for k in d))
+    per_stage = {k: {"recompute_all": _stats([d.get(k, 0.0) for d in full_t]),
+                     "streaming": _stats([d.get(k, 0.0) for d in stream_t])} for k in stages}
+    post_keys = [k for k in stages if k.endswith("_postprocess")]
+    flops = count_flops(cfg)
+    s = cfg.receptive_field
+    stream_gflops = flops["total"] - (s - 1) / s * (flops["image_encoder"] + flops["view_transformer"])
+    frame = _stats(stream_total)
+    full_stats = _stats(full_total)
+    redec_stats = {t: _stats(v) for t, v in redec.items()}
+    slowest = max(redec_stats, key=lambda t: redec_stats[t]["median"])
+    res = {
+        "config": cfg.name, "reps": reps, "warmup": warmup, "images_recompute_all": s * 6, "images_streaming": 6,
+        "stages": per_stage,
+        "recompute_all_s": full_stats, "streaming_s": frame,
+        "postprocess_s": {"recompute_all": sum(per_stage[k]["recompute_all"]["median"] for k in post_keys),
+                          "streaming": sum(per_stage[k]["streaming"]["median"] for k in post_keys)},
+        "frame_s": frame["median"], "frame_min_s": frame["min"],
+        "streaming_speedup": full_stats["median"] / frame["median"],
+        "streaming_speedup_min": full_stats["min"] / frame["min"],
+        "redecode_s": redec_stats, "redecode_slowest_task": slowest,
+        "redecode_fraction": redec_stats[slowest]["median"] / frame["median"],
+        "gflops": {k: v for k, v in flops.items()}, "gflops_streaming": stream_gflops,
+        "gflops_per_s_streaming": stream_gflops / frame["median"],
+        "checks": {"streaming_vs_recompute_present_bev": max_diff(stream.present_bev, ref.present_bev),
+                   "streaming_vs_recompute_outputs": max_diff(stream.outputs, ref.outputs),
+                   "redecode_same_grid": redec_check,
+                   "redecode_max_abs_diff": max(redec_check.values(), default=0.0)},
+        "peak_rss_mib": peak_rss_mib(),
+        "params": model.trainable_parameters(),
+    }
+    res["goals"] = {k: {"goal": g, "value": res[k], "met": (res[k] <= g if k != "streaming_speedup" else res[k] >= g)}
+                    for k, g in GOALS.items()}
+    return res
+
+
+def render(r: dict[str, Any]) -> str:
+    rows = []
+    for k, v in r["stages"].items():
+        rows.append([k, v["recompute_all"]["min"] * 1e3, v["recompute_all"]["median"] * 1e3,
+                     v["streaming"]["min"] * 1e3, v["streaming"]["median"] * 1e3])
+    rows.append(["**network total**", r["recompute_all_s"]["min"] * 1e3, r["recompute_all_s"]["median"] * 1e3,
+                 r["streaming_s"]["min"] * 1e3, r["streaming_s"]["median"] * 1e3])
+    lines = [f"### {r['config']} ({r['reps']} reps after {r['warmup']} warm-up; {r['params']:,} params; "
+             f"peak RSS {r['peak_rss_mib']:.0f} MiB)\n",
+             table(["stage (ms)", f"recompute-all ({r['images_recompute_all']} img) min", "median",
+                    "streaming (6 img) min", "median"], rows), ""]
+    g = r["gflops"]
+    lines.append("GFLOPs (2 per MAC, recompute-all): " + ", ".join(f"{k} {v:.1f}" for k, v in g.items())
+                 + f"; streaming {r['gflops_streaming']:.1f} ({r['gflops_per_s_streaming']:.0f} GFLOP/s achieved)")
+    lines.append("")
+    lines.append(table(["re-decode after a grid change (ms)", "min", "median", "fraction of streaming frame"],
+                       [[t, v["min"] * 1e3, v["median"] * 1e3, v["median"] / r["frame_s"]]
+                        for t, v in r["redecode_s"].items()]))
+    lines.append("")
+    gl = r["goals"]
+    lines.append("goals: " + "; ".join(f"{k} = {v['value']:.3g} (goal {'<=' if k != 'streaming_speedup' else '>='} "
+                                       f"{v['goal']}: {'met' if v['met'] else 'MISSED'})" for k, v in gl.items()))
+    c = r["checks"]
+    lines.append(f"checks: streaming vs recompute-all max |diff| present BEV {c['streaming_vs_recompute_present_bev']:.2g}, "
+                 f"outputs {c['streaming_vs_recompute_outputs']:.2g}; re-decode on the same grid "
+                 f"{c['redecode_max_abs_diff']:.2g}; post-processing (streaming) {r['postprocess_s']['streaming'] * 1e3:.1f} ms")
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="nano", help="comma list of presets: " + ", ".join(PRESETS))
+    p.add_argument("--warmup", type=int, default=None, help="untimed runs first (default 1 for nano, 0 otherwise)")
+
+
+def main(args: argparse.Namespace) -> int:
+    names = [c for c in args.config.split(",") if c]
+    results = []
+    for name in names:
+        heavy = not name.startswith("nano")
+        reps = 1 if args.quick else (args.reps or (1 if heavy else 5))
+        warmup = args.warmup if args.warmup is not None else (0 if heavy else 1)
+        results.append(run_preset(name, reps, warmup, quick=args.quick))
+    head = results[0]
+    res = {"bench": "e2e", "quick": bool(args.quick), "machine": machine(), "results": results,
+           "config": head["config"], "frame_s": head["frame_s"], "streaming_speedup": head["streaming_speedup"],
+           "redecode_fraction": head["redecode_fraction"], "goals": head["goals"]}
+    if args.json:
+        print_json(res)
+    else:
+        print(f"## End to end (machine {res['machine']['cpu']}, {res['machine']['torch_threads']} threads)\n")
+        print("\n\n".join(render(r) for r in results))
+    return 0

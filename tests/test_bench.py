@@ -1,0 +1,91 @@
+"""Smoke runs of the benchmarks (``beverse bench <name> --quick --json``): one JSON object with the documented keys,
+and the compared implementations agree to float tolerance. Timings are never asserted (noisy shared machine)."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_bench(*args: str, timeout: float = 300.0) -> dict:
+    # one thread: a quick smoke run is latency-bound, and 2 OpenMP threads on 2 busy cores are far slower
+    proc = subprocess.run([sys.executable, "-m", "beverse", "bench", *args, "--quick", "--json", "--threads", "1"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = [l for l in proc.stdout.splitlines() if l.strip()]
+    assert len(lines) == 1, f"expected exactly one JSON line on stdout, got {len(lines)}: {proc.stdout[:500]}"
+    return json.loads(lines[0])
+
+
+def test_bench_pool_quick():
+    res = run_bench("pool")
+    assert res["bench"] == "pool"
+    for key in ("speedup_vs_cumsum", "max_abs_diff", "max_abs_diff_all", "shapes", "machine"):
+        assert key in res
+    assert res["speedup_vs_cumsum"] > 0
+    assert res["max_abs_diff"] < 1e-5  # ours vs the float64 reference
+    for shape in res["shapes"]:
+        assert set(shape["forward"]) == {"ours", "cumsum", "cumsum_ranks_given", "naive"}
+        assert set(shape["forward_backward"]) == {"ours", "cumsum", "naive"}
+        assert shape["plan_reused"]
+        for v in shape["forward"].values():
+            assert v["max_abs_diff"] < 1e-4 * max(1.0, shape["ref_max_abs"])
+        for v in shape["forward_backward"].values():
+            assert v["max_abs_diff"] < 1e-4
+            assert v["grad_depth_max_abs_diff"] < 1e-4
+            assert v["grad_context_max_abs_diff"] < 1e-4
+
+
+def test_bench_future_quick():
+    res = run_bench("future")
+    assert res["bench"] == "future"
+    assert "memory_ratio_iterflow_vs_fiery" in res and "time_ratio_iterflow_vs_fiery" in res
+    variants = {r["variant"] for r in res["results"]}
+    assert variants == {"iterative_flow", "fiery"}
+    for r in res["results"]:
+        assert all(math.isfinite(x) for x in [r["loss_first"], *r["losses"]])
+        assert r["gflop_step"] > 0 and r["params"] > 0
+    if all(r["hwm_reset"] for r in res["results"]):
+        assert res["memory_ratio_iterflow_vs_fiery"] > 0
+
+
+def test_bench_e2e_quick():
+    res = run_bench("e2e", "--config", "nano")
+    assert res["bench"] == "e2e"
+    for key in ("frame_s", "streaming_speedup", "redecode_fraction", "goals"):
+        assert key in res
+    r = res["results"][0]
+    assert r["images_recompute_all"] == 18 and r["images_streaming"] == 6
+    for stage in ("image_encoder", "view_transformer", "temporal"):
+        assert stage in r["stages"]
+    for task in ("map", "3dod", "motion"):
+        assert f"{task}_decoder" in r["stages"] and task in r["redecode_s"]
+    assert r["gflops"]["total"] > r["gflops_streaming"] > 0
+    checks = r["checks"]
+    assert checks["streaming_vs_recompute_present_bev"] < 1e-5
+    assert checks["streaming_vs_recompute_outputs"] < 1e-4
+    assert checks["redecode_max_abs_diff"] < 1e-5
+
+
+def test_bench_viewer_quick():
+    proc_res = run_bench("viewer") if _viewers_present() else None
+    if proc_res is None:
+        pytest.skip("viewers/ modules not present")
+    res = proc_res
+    assert res["bench"] == "viewer"
+    d = res["loads"]["default"]
+    assert d["counts"]["cameras"] == 6 and d["counts"]["points"] > 0 and d["counts"]["bev_images"] > 0
+    assert d["viser"]["client_received_all"] and d["viser"]["bytes_per_frame"] > 0
+    assert d["rerun"]["bytes_per_frame"] > 0
+    for key in ("build_frame_ms", "viser_push_ms", "rerun_log_ms"):
+        assert res[key] > 0
+
+
+def _viewers_present() -> bool:
+    return all((ROOT / "viewers" / f).is_file() for f in ("frame_builder.py", "viser_scene.py", "rerun_log.py"))
