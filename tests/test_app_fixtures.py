@@ -109,6 +109,17 @@ class FakeDataset:
         return item
 
 
+def _resolve_buffers(obj, buffers):
+    """Replace viser's ``{"__binary_index": i, "dtype": ...}`` placeholders by numpy arrays (flat)."""
+    if isinstance(obj, dict):
+        if "__binary_index" in obj and "dtype" in obj:
+            return np.frombuffer(buffers[obj["__binary_index"]], dtype=np.dtype(obj["dtype"]))
+        return {k: _resolve_buffers(v, buffers) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_resolve_buffers(v, buffers) for v in obj]
+    return obj
+
+
 class ViserWsClient:
     """A raw viser websocket client standing in for a browser tab (own thread + asyncio loop).
 
@@ -159,7 +170,14 @@ class ViserWsClient:
                     continue
                 n_inner, n_comp = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
                 payload = msgspec.msgpack.decode(dec.decompress(raw[16:16 + n_comp], max_output_size=n_inner))
-                msgs = payload.get("messages", []) if isinstance(payload, dict) else []
+                if not isinstance(payload, dict):
+                    continue
+                buffers, offset = [], 16 + n_comp
+                for length in payload.get("binaryBufferLengths", ()):
+                    offset += (8 - offset % 8) % 8
+                    buffers.append(raw[offset:offset + length])
+                    offset += length
+                msgs = [_resolve_buffers(m, buffers) for m in payload.get("messages", [])]
                 with self._cv:
                     self.messages.extend(m for m in msgs if isinstance(m, dict))
                     self._cv.notify_all()
@@ -188,6 +206,20 @@ class ViserWsClient:
                 if left <= 0:
                     raise TimeoutError("no matching viser message")
                 self._cv.wait(left)
+
+    def settle(self, quiet: float = 0.5, timeout: float = 60.0) -> None:
+        """Wait until no message arrived for ``quiet`` seconds (the server-side work is done first)."""
+        import time
+
+        t0 = time.monotonic()
+        n = -1
+        while time.monotonic() - t0 < timeout:
+            with self._cv:
+                cur = len(self.messages)
+            if cur == n:
+                return
+            n = cur
+            time.sleep(quiet)
 
     def gui(self, label: str) -> dict:
         """The GUI creation message whose props carry ``label``."""

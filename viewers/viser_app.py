@@ -78,20 +78,22 @@ class ClientView:
         self.frame: StudioFrame | None = None
         self.probe: DepthProbe | None = None
         self.frames_received = 0
+        self.refreshes = 0
         self.last_share: str | None = None
         self.errors: list[str] = []
         self._trained = backend.trained_grids()
         self._extent = backend.bev_extent()
-        self._grids: dict[str, BEVGrid] = dict(self._trained)
-        self._good_grids: dict[str, BEVGrid] = dict(self._trained)
+        self._grids: dict[str, BEVGrid] = dict(self._trained)  # the last accepted grids
+        self._last_refused: dict[str, BEVGrid] = {}
         self._lock = threading.Lock()
+        self._grid_lock = threading.RLock()
         self._wake = threading.Event()
         self._idle = threading.Event()
         self._stop = False
         self._need_predict = True
         self._need_probe = True
         self._need_redraw = True
-        self._quiet = 0  # > 0 while the view itself moves the grid sliders (revert / reset)
+        self._quiet = 0  # > 0 while the view itself moves the grid sliders (revert / reset), under _grid_lock
         self.c = ClientControls()
         self._image_size = (0, 0)
         self._build_gui()
@@ -187,46 +189,48 @@ class ClientView:
         self._mark(predict=True, probe=True)
 
     def _on_grid(self) -> None:
-        with self._lock:
+        """A grid slider moved: validate the new task grids; accept (re-decode) or refuse (notify, revert)."""
+        with self._grid_lock:  # re-entrant: reverting the sliders may fire this again, in or out of this thread
             if self._quiet:
                 return
-        grids = {}
-        for task, tc in self.c.grids.items():
-            base = self._trained[task]
-            step = float(tc.step.value)
-            x0, x1 = (float(v) for v in tc.x.value)
-            y0, y1 = (float(v) for v in tc.y.value)
-            grids[task] = BEVGrid((x0, x1, step), (y0, y1, step), base.zbound)
-        changed = {t: g for t, g in grids.items() if g != self._grids.get(t)}
-        if not changed:
-            return
-        try:
-            self.backend.validate_grids(changed)
-        except ValueError as exc:
-            self._notify("grid refused", str(exc), "red")
-            self._set_grid_sliders(self._good_grids)
-            return
-        with self._lock:
-            self._grids.update(changed)
+            grids = {}
+            for task, tc in self.c.grids.items():
+                step = float(tc.step.value)
+                x0, x1 = (float(v) for v in tc.x.value)
+                y0, y1 = (float(v) for v in tc.y.value)
+                grids[task] = BEVGrid((x0, x1, step), (y0, y1, step), self._trained[task].zbound)
+            changed = {t: g for t, g in grids.items() if g != self._grids.get(t)}
+            if not changed:
+                return
+            try:
+                self.backend.validate_grids(changed)
+            except ValueError as exc:
+                if changed != self._last_refused:
+                    self._notify("grid refused", str(exc), "red")
+                self._last_refused = changed
+                self._set_grid_sliders(self._grids)
+                return
+            with self._lock:
+                self._grids.update(changed)
         self._mark(predict=True)
 
     def _set_grid_sliders(self, grids: dict[str, BEVGrid]) -> None:
-        with self._lock:
+        with self._grid_lock:
             self._quiet += 1
-        try:
-            for task, g in grids.items():
-                tc = self.c.grids[task]
-                tc.x.value = (g.xbound[0], g.xbound[1])
-                tc.y.value = (g.ybound[0], g.ybound[1])
-                tc.step.value = round(g.xbound[2], 2)
-        finally:
-            with self._lock:
+            try:
+                for task, g in grids.items():
+                    tc = self.c.grids[task]
+                    tc.x.value = (g.xbound[0], g.xbound[1])
+                    tc.y.value = (g.ybound[0], g.ybound[1])
+                    tc.step.value = round(g.xbound[2], 2)
+            finally:
                 self._quiet -= 1
 
     def _reset_grids(self) -> None:
-        self._set_grid_sliders(self._trained)
-        with self._lock:
-            self._grids = dict(self._trained)
+        with self._grid_lock:
+            self._set_grid_sliders(self._trained)
+            with self._lock:
+                self._grids = dict(self._trained)
         self._mark(predict=True)
 
     def _notify(self, title: str, body: str, color: str = "blue") -> None:
@@ -273,6 +277,15 @@ class ClientView:
         """Block until the refresh thread has handled every pending change (tests)."""
         return self._idle.wait(timeout)
 
+    def wait_refresh(self, after: int, timeout: float = 60.0) -> bool:
+        """Block until more than ``after`` refreshes happened and nothing is pending (tests)."""
+        t0 = time.monotonic()
+        while self.refreshes <= after:
+            if time.monotonic() - t0 > timeout:
+                return False
+            time.sleep(0.02)
+        return self._idle.wait(max(timeout - (time.monotonic() - t0), 0.0))
+
     # -- refresh thread ---------------------------------------------------------------------------------------
     def _loop(self) -> None:
         while True:
@@ -285,6 +298,7 @@ class ClientView:
                 self._need_predict = self._need_probe = self._need_redraw = False
             try:
                 self._refresh(predict or self.frame is None, probe, redraw)
+                self.refreshes += 1
             except ValueError as exc:
                 self._notify("request refused", str(exc), "red")
             except Exception as exc:  # keep the tab alive whatever happens
