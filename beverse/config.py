@@ -252,12 +252,14 @@ def _single_task(cfg: BEVerseConfig, name: str, task: str) -> BEVerseConfig:
 def _nano() -> BEVerseConfig:
     """CPU demo preset: every stage of the paper, task grid extents kept, sizes cut for 2 cores.
 
-    ResNet-18 at 128x352, neck 128, 59 depth bins, 32-ch BEV at 0.8 m, temporal 3 frames, one shared task
+    ResNet-18 layout at 3/4 width (base 48 channels; the committed demo checkpoint stays under 25 MB in fp16) at
+    128x352, neck 128, 59 depth bins, 32-ch BEV at 0.8 m, temporal 3 frames, one shared task
     encoder before the per-task grid samplers, map grid at 0.3 m, motion grid at 1.0 m with 4 future frames.
     """
     return BEVerseConfig(
         name="nano",
-        image_encoder=ImageEncoderConfig(backbone=ResNetConfig(depth=18), neck_channels=128, image_size=(128, 352)),
+        image_encoder=ImageEncoderConfig(backbone=ResNetConfig(depth=18, base_channels=48), neck_channels=128,
+                                         image_size=(128, 352)),
         view_transformer=ViewTransformerConfig(context_channels=32),
         head=HeadConfig(
             in_channels=32,
