@@ -14,12 +14,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from shapely import STRtree
 from shapely.geometry import Point, Polygon
 from shapely.ops import unary_union
 
 from beverse.config import CLASS_NAMES
-from beverse.data.world import build_world, simulate_scene
-from beverse.data.writer import GenerateOptions, generate_dataset, map_expansion
+from beverse.data.world import box_corners, build_world, simulate_scene
+from beverse.cli import main as cli_main
+from beverse.data.writer import GenerateOptions, OutputExistsError, generate_dataset, map_expansion
 
 VERSION = "v1.0-mini"
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
@@ -358,13 +360,34 @@ def test_same_seed_gives_identical_tables(tmp_path: Path) -> None:
     jpg = sorted(a.glob("samples/CAM_FRONT/*.jpg"))[0].relative_to(a)
     assert (a / jpg).read_bytes() == (b / jpg).read_bytes()
     assert map_expansion(build_world(7)) != map_expansion(build_world(8))
+    with pytest.raises(OutputExistsError):  # never writes over an existing dataset silently
+        generate(a, 3, (176, 99))
+
+
+def test_generate_command(tmp_path: Path) -> None:
+    out = tmp_path / "root"
+    args = ["generate", "--out", str(out), "--scenes", "1", "--samples-per-scene", "2", "--seed", "5",
+            "--image-size", "96x54", "--lidar-beams", "8", "--lidar-azimuths", "90"]
+    assert cli_main(args) == 0
+    sd = json.loads((out / VERSION / "sample_data.json").read_text())
+    assert len(sd) == 2 * 7 and {r["width"] for r in sd if r["fileformat"] == "jpg"} == {96}
+    assert cli_main(args) == 1  # exists
+    stale = out / "samples" / "CAM_FRONT" / "stale.jpg"
+    stale.write_bytes(b"x")
+    assert cli_main(args[:-4] + ["--seed", "6", "--overwrite"]) == 0
+    assert stale.exists()  # files that are not ours are kept
+    names = {r["filename"] for r in json.loads((out / VERSION / "sample_data.json").read_text())}
+    on_disk = {str(p.relative_to(out)) for p in (out / "samples").rglob("*") if p.is_file()}
+    assert on_disk == names | {"samples/CAM_FRONT/stale.jpg"}  # the seed-5 files were removed
+    with pytest.raises(SystemExit):
+        cli_main(["generate", "--out", str(out), "--image-size", "wide"])
 
 
 def test_scene_has_all_classes_and_agents_stay_on_their_surfaces() -> None:
     world = build_world(3)
     sim = simulate_scene(world, 0, 40, 3)
-    classes = {NAME_TO_CLASS[a.category] for a in sim.agents}
-    assert classes == set(CLASS_NAMES)
+    near_ego = [a for a in sim.agents if np.hypot(*(a.states[:, :2] - sim.ego[:, :2]).T).min() < 50.0]
+    assert {NAME_TO_CLASS[a.category] for a in near_ego} == set(CLASS_NAMES)
     road = Polygon(world.network_rect, [b for b in world.blocks]).buffer(0.05)
     moving_cars = [a for a in sim.agents if a.mode == "moving" and a.category == "vehicle.car"]
     assert moving_cars
@@ -378,6 +401,18 @@ def test_scene_has_all_classes_and_agents_stay_on_their_surfaces() -> None:
     for a in people:  # on sidewalks and zebra crossings; construction workers inside their zone on the road
         area = road if a.category.endswith("construction_worker") else allowed
         assert all(area.contains(Point(*xy)) for xy in a.states[:, :2]), a.key
+    # vehicles (moving or parked) do not drive into anything; pedestrians may brush past each other
+    overlaps = 0
+    for k in range(0, 40, 2):
+        polys = [Polygon(box_corners(np.array([[*a.states[k, :2], 0.0]]), a.size[None], a.states[k, 2:3])[0][
+            [2, 3, 7, 6], :2]) for a in sim.agents]
+        tree = STRtree(polys)
+        for i, p in enumerate(polys):
+            for j in tree.query(p):
+                if j > i and (sim.agents[i].category.startswith("vehicle") or
+                              sim.agents[j].category.startswith("vehicle")):
+                    overlaps += p.intersection(polys[j]).area > 0.05
+    assert overlaps <= 3, f"{overlaps} vehicle overlaps"
     ego_step = np.hypot(*np.diff(sim.ego[:, :2], axis=0).T)
     assert ego_step.max() < 7.0 and ego_step.sum() > 20.0  # the ego drives at a plausible speed
     assert all(road.contains(Point(*xy)) for xy in sim.ego[:, :2])

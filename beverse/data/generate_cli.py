@@ -13,7 +13,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from beverse.data.writer import GenerateOptions, generate_dataset
+from beverse.data.writer import GenerateOptions, OutputExistsError, generate_dataset
 
 __all__ = ["add_arguments", "main", "parse_image_size"]
 
@@ -40,6 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality (default 85)")
     parser.add_argument("--lidar-beams", type=int, default=32, help="LiDAR beams (default 32)")
     parser.add_argument("--lidar-azimuths", type=int, default=360, help="LiDAR azimuth steps per sweep (default 360)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing synthetic dataset of this version in --out")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -49,9 +51,13 @@ def main(args: argparse.Namespace) -> int:
     opts = GenerateOptions(out=args.out, n_scenes=args.scenes, samples_per_scene=args.samples_per_scene,
                            seed=args.seed, version=args.version, image_size=tuple(args.image_size),
                            jpeg_quality=args.jpeg_quality, lidar_beams=args.lidar_beams,
-                           lidar_azimuths=args.lidar_azimuths)
-    with tqdm(total=opts.n_scenes * opts.samples_per_scene, unit="sample", desc="generate") as bar:
-        report = generate_dataset(opts, progress=bar.update)
+                           lidar_azimuths=args.lidar_azimuths, overwrite=args.overwrite)
+    try:
+        with tqdm(total=opts.n_scenes * opts.samples_per_scene, unit="sample", desc="generate") as bar:
+            report = generate_dataset(opts, progress=bar.update)
+    except OutputExistsError as exc:
+        print(f"error: {exc}")
+        return 1
     summary = asdict(report)
     print(json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in summary.items()}, indent=1))
     return 0

@@ -129,6 +129,24 @@ class Polyline:
         s = np.clip(np.asarray(s, float), 0.0, self.length)
         return np.stack([np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1])], -1)
 
+    def position_extended(self, s: np.ndarray | float) -> np.ndarray:
+        """Like :meth:`position`, but continued straight beyond both ends."""
+        s = np.asarray(s, float)
+        p = self.position(s)
+        before, after = np.minimum(s, 0.0), np.maximum(s - self.length, 0.0)
+        u0 = (self.points[1] - self.points[0]) / max(self.s[1], 1e-9)
+        u1 = (self.points[-1] - self.points[-2]) / max(self.s[-1] - self.s[-2], 1e-9)
+        return p + before[..., None] * u0 + after[..., None] * u1
+
+    def chord_pose(self, s: float, half_base: float) -> tuple[np.ndarray, float]:
+        """Pose (centre, yaw) of a vehicle whose two axles, ``2 * half_base`` apart, are both on the path around
+        arc length ``s`` (so long vehicles cut corners like real ones instead of swinging out)."""
+        if half_base <= 1e-6:
+            return self.position(s), float(self.heading(s))
+        front, rear = self.position_extended(s + half_base), self.position_extended(s - half_base)
+        d = front - rear
+        return (front + rear) / 2, math.atan2(d[1], d[0])
+
     def heading(self, s: np.ndarray | float) -> np.ndarray:
         """Headings (radians, wrapped to [-pi, pi)) at arc lengths ``s``."""
         s = np.clip(np.asarray(s, float), 0.0, self.length)
@@ -732,6 +750,8 @@ def _sample_size(rng: np.random.Generator, category: str, has_rider: bool = True
     mean, std = _VEHICLE_SIZES[category]
     size = np.array(mean) + rng.normal(0, 1, 3) * np.array(std) * 0.7
     size = np.maximum(size, np.array(mean) * 0.7)
+    if mean[0] >= 2.4:  # wide vehicles: never wider than the mean (they must fit lanes and parking strips)
+        size[0] = min(size[0], mean[0])
     if category in _RIDERLESS_HEIGHT and not has_rider:
         size[2] = _RIDERLESS_HEIGHT[category]
     return np.round(size, 3)
@@ -808,6 +828,14 @@ class _Mover:
     def headway(self) -> float:
         return 0.8 if self.is_pedestrian else 1.5
 
+    @property
+    def half_base(self) -> float:
+        """Half the axle distance (m) used to place the body on the path (0 for pedestrians)."""
+        return 0.0 if self.is_pedestrian else 0.6 * self.half_length
+
+    def pose(self) -> tuple[np.ndarray, float]:
+        return self.path.chord_pose(self.s, self.half_base)
+
 
 def _speed_limits(path: Polyline, v_des: float, a_lat: float = 2.2, decel: float = 2.0) -> np.ndarray:
     s = np.arange(0.0, path.length + 1.0, 1.0)
@@ -845,8 +873,9 @@ def _simulate(movers: list[_Mover], n_samples: int) -> np.ndarray:
     disc_t = np.linspace(-1.0, 1.0, _N_DISCS)[None, :, None]
     claims: dict[int, dict[int, tuple[int, int, int]]] = {}
     for step in range((n_samples - 1) * steps_per_sample + 1):
-        pos = np.stack([m.path.position(m.s) for m in movers])
-        yaw = np.array([float(m.path.heading(m.s)) for m in movers])
+        poses = [m.pose() for m in movers]
+        pos = np.stack([p for p, _ in poses])
+        yaw = np.array([y for _, y in poses])
         if step % steps_per_sample == 0:
             out[:, step // steps_per_sample] = np.column_stack([pos, yaw, [m.v for m in movers]])
         f = np.stack([np.cos(yaw), np.sin(yaw)], -1)
@@ -948,13 +977,26 @@ def simulate_scene(world: World, scene_index: int, n_samples: int, seed: int) ->
     def free(p: np.ndarray, r: float, taken: list[tuple[np.ndarray, float]]) -> bool:
         return all(np.hypot(*(p - q)) > r + rq for q, rq in taken)
 
+    # staged near the ego route, so that every scene shows every class: two buses on nearby lanes, a construction
+    # zone, a cone + barrier group and a parked trailer on parking strips the ego passes
+    route_pts = ego_path.position(np.linspace(ego_s0, ego_s0 + 0.6 * ego_v * duration, 30))
+    staged = _staged_strips(world, route_pts, bounds)
+    lane_mid = np.array([(ln.start + ln.end) / 2 for ln in world.lanes])
+    near_lanes = [i for i in range(len(world.lanes))
+                  if np.hypot(*(route_pts - lane_mid[i]).T).min() < 50.0 and i != ego_lane]
+
     # moving vehicles on lanes inside the region: about one per 40 m of lane
     lane_ids = [ln.index for ln in world.lanes if _near(np.stack([ln.start, ln.end]), bounds).any()]
     lane_len = sum(world.lanes[i].length for i in lane_ids)
     n_moving = int(lane_len / 40.0)
-    for a in range(n_moving):
-        cat, _, (v0, v1) = _choose(rng, _MOVING_MIX)
-        lane = int(rng.choice(lane_ids))
+    n_staged_buses = 2 if near_lanes else 0
+    for a in range(n_staged_buses + n_moving):
+        if a < n_staged_buses:
+            cat, _, (v0, v1) = next(m for m in _MOVING_MIX if m[0] == "vehicle.bus.rigid")
+            lane = int(rng.choice(near_lanes))
+        else:
+            cat, _, (v0, v1) = _choose(rng, _MOVING_MIX)
+            lane = int(rng.choice(lane_ids))
         ln = world.lanes[lane]
         n_lanes = world.stretches[ln.stretch].road.lanes_per_dir
         if cat in _CYCLES and ln.lane_index != n_lanes - 1:
@@ -975,7 +1017,7 @@ def simulate_scene(world: World, scene_index: int, n_samples: int, seed: int) ->
         veh_meta.append((f"moving:{a}", cat, size, "moving", True, int(rng.integers(0, 1 << 16))))
 
     # parked vehicles along the parking strips, construction zones, cones, barriers
-    zone_budget = int(rng.integers(1, 4))
+    zone_budget = int(rng.integers(0, 2))
     for st in world.stretches:
         r = st.road
         m0, m1 = st.marking_range
@@ -987,9 +1029,32 @@ def simulate_scene(world: World, scene_index: int, n_samples: int, seed: int) ->
             axis_yaw = 0.0 if r.axis == 0 else math.pi / 2
             # parked cars face the traffic direction of their side
             travel_yaw = axis_yaw if (side < 0) == (r.axis == 0) else float(_wrap(axis_yaw + math.pi))
+            reserved = staged.get((st.index, side))
             cur = m0 + float(rng.uniform(0.0, 6.0))
             while cur < m1 - 3.0:
-                if zone_budget > 0 and rng.random() < 0.04 and m1 - cur > 30.0:
+                if reserved is not None and cur + 13.0 > reserved[0]:
+                    start, kind = reserved
+                    if kind == "zone":
+                        zone = _construction_zone(rng, st, start, _STAGED_ZONE_LENGTH, lat, side, travel_yaw,
+                                                  n_samples, len(static_tracks))
+                        end = start + _STAGED_ZONE_LENGTH + 1.5
+                    elif kind == "trailer":
+                        size = _sample_size(rng, "vehicle.trailer")
+                        p = st.point(start + size[1] / 2, side * (r.half_width - 0.2 - size[0] / 2))
+                        zone = [AgentTrack(f"parked:{len(static_tracks)}", "vehicle.trailer", size, "parked",
+                                           _static_states(n_samples, p[0], p[1], travel_yaw), False,
+                                           int(rng.integers(0, 1 << 16)))]
+                        end = start + size[1]
+                    else:
+                        zone = _cone_row(rng, st, start, m1, lat, n_samples, len(static_tracks), axis_yaw,
+                                         kerbside, with_barriers=True)
+                        end = start + _STAGED_ROW_LENGTH
+                    static_tracks += zone
+                    kerbside += [(z.states[0, :2], float(z.size[1]) / 2) for z in zone]
+                    reserved = None
+                    cur = end + float(rng.uniform(2.0, 6.0))
+                    continue
+                if zone_budget > 0 and rng.random() < 0.04 and m1 - cur > 30.0 and reserved is None:
                     zone_len = float(rng.uniform(14.0, 24.0))
                     zone = _construction_zone(rng, st, cur, zone_len, lat, side, travel_yaw, n_samples,
                                               len(static_tracks))
@@ -998,17 +1063,20 @@ def simulate_scene(world: World, scene_index: int, n_samples: int, seed: int) ->
                     zone_budget -= 1
                     cur += zone_len + float(rng.uniform(3.0, 8.0))
                     continue
-                if rng.random() < 0.35:
+                if rng.random() < 0.45:  # free parking space
                     cur += float(rng.uniform(4.0, 18.0))
                     continue
                 cat, _ = _choose(rng, _PARKED_MIX)
                 size = _sample_size(rng, cat, has_rider=False)
                 c = cur + size[1] / 2
-                if c + size[1] / 2 > m1:
-                    break
+                if c + size[1] / 2 > m1 or (reserved is not None and c + size[1] / 2 > reserved[0] - 1.0):
+                    cur = c + size[1] / 2 if reserved is None else reserved[0] - 13.0
+                    if reserved is None:
+                        break
+                    continue
                 curb_gap = float(rng.uniform(0.1, 0.3))  # parked with the outer side close to the curb
                 p = st.point(c, side * (r.half_width - curb_gap - size[0] / 2))
-                yaw = travel_yaw + float(rng.normal(0, 0.02))
+                yaw = travel_yaw + float(rng.normal(0, 0.05 / size[1]))  # ends stay within ~5 cm
                 if _near(p[None], bounds)[0] and free(p, size[1] / 2, kerbside):
                     kerbside.append((p, size[1] / 2))
                     static_tracks.append(AgentTrack(f"parked:{len(static_tracks)}", cat, size, "parked",
@@ -1016,8 +1084,8 @@ def simulate_scene(world: World, scene_index: int, n_samples: int, seed: int) ->
                                                     False, int(rng.integers(0, 1 << 16))))
                 cur = c + size[1] / 2 + float(rng.uniform(1.0, 3.5))
             # cone rows and barrier rows on the parking strip
-            if rng.random() < 0.12:
-                static_tracks += _cone_row(rng, st, float(rng.uniform(m0, max(m0, m1 - 15))), lat, n_samples,
+            if rng.random() < 0.12 and (st.index, side) not in staged:
+                static_tracks += _cone_row(rng, st, float(rng.uniform(m0, max(m0, m1 - 15))), m1, lat, n_samples,
                                            len(static_tracks), axis_yaw, kerbside)
 
     # parked bicycles on the sidewalk (building side), in small groups
@@ -1089,6 +1157,41 @@ def simulate_scene(world: World, scene_index: int, n_samples: int, seed: int) ->
     return SceneSim(scene_index, ego, agents, bounds)
 
 
+_STAGED_ZONE_LENGTH = 18.0
+_STAGED_ROW_LENGTH = 28.0
+
+
+def _staged_strips(world: World, route_pts: np.ndarray, bounds: tuple[float, float, float, float]
+                   ) -> dict[tuple[int, float], tuple[float, str]]:
+    """The three parking strips closest to the ego route: (stretch, side) -> (axis start, kind); kinds are a
+    construction ``zone``, a cone + barrier ``row`` and a parked ``trailer``.
+
+    The staged item is centred on the strip point nearest to the route (clamped into the strip)."""
+    ranked = []
+    for st in world.stretches:
+        m0, m1 = st.marking_range
+        for side in (1.0, -1.0):
+            lat = side * (st.road.half_width - PARKING_WIDTH / 2)
+            a, b = st.point(m0, lat), st.point(m1, lat)
+            if not _near(np.stack([a, b]), bounds).any():
+                continue
+            d = b - a
+            t = np.clip(((route_pts - a) @ d) / float(d @ d), 0.0, 1.0)
+            dist = np.hypot(*(a + t[:, None] * d - route_pts).T)
+            k = int(np.argmin(dist))
+            ranked.append((float(dist[k]), st.index, side, m0 + float(t[k]) * (m1 - m0), m0, m1))
+    ranked.sort()
+    out: dict[tuple[int, float], tuple[float, str]] = {}
+    for kind, length in (("zone", _STAGED_ZONE_LENGTH + 4.0), ("row", _STAGED_ROW_LENGTH), ("trailer", 16.0)):
+        for dist, si, side, centre, m0, m1 in ranked:
+            if (si, side) in out or m1 - m0 < length + 4.0 or dist > 30.0:
+                continue
+            start = float(np.clip(centre - length / 2, m0 + 2.0, m1 - length - 2.0))
+            out[(si, side)] = (start, kind)
+            break
+    return out
+
+
 def _ped_route(rng: np.random.Generator, world: World, edge: PedEdge, length: float) -> Polyline:
     by_start: dict[int, list[PedEdge]] = {}
     for e in world.ped_edges:
@@ -1123,7 +1226,7 @@ def _construction_zone(rng: np.random.Generator, st: Stretch, start: float, leng
                                   _static_states(n, p[0], p[1], float(rng.uniform(-np.pi, np.pi))), False, 0))
     size_v = _sample_size(rng, "vehicle.construction")
     if size_v[1] < length - 2.0:
-        p = st.point(start + length / 2, lat + side * 1.55)
+        p = st.point(start + length / 2, lat + side * 0.6)  # clear of the barriers, 0.5 m over the curb
         out.append(AgentTrack(f"construction:{k0 + len(out)}", "vehicle.construction", size_v, "parked",
                               _static_states(n, p[0], p[1], travel_yaw), False, int(rng.integers(0, 1 << 16))))
     p = st.point(start + 1.5, lat + side * 0.5)
@@ -1133,8 +1236,10 @@ def _construction_zone(rng: np.random.Generator, st: Stretch, start: float, leng
     return out
 
 
-def _cone_row(rng: np.random.Generator, st: Stretch, start: float, lat: float, n: int, k0: int, axis_yaw: float,
-              occupied: list) -> list[AgentTrack]:
+def _cone_row(rng: np.random.Generator, st: Stretch, start: float, end: float, lat: float, n: int, k0: int,
+              axis_yaw: float, occupied: list, with_barriers: bool = False) -> list[AgentTrack]:
+    """3-6 cones 2.5 m apart along a parking strip from ``start``, then (always if ``with_barriers``, else half of
+    the time) 2-4 barriers; nothing beyond ``end`` (axis coordinate)."""
     out = []
     for c in range(int(rng.integers(3, 7))):
         p = st.point(start + c * 2.5, lat + float(rng.normal(0, 0.1)))
@@ -1143,10 +1248,13 @@ def _cone_row(rng: np.random.Generator, st: Stretch, start: float, lat: float, n
         out.append(AgentTrack(f"cone:{k0 + len(out)}", "movable_object.trafficcone",
                               _sample_size(rng, "movable_object.trafficcone"), "static",
                               _static_states(n, p[0], p[1], axis_yaw), False, 0))
-    if rng.random() < 0.5:
+    if with_barriers or rng.random() < 0.5:
         size_b = _sample_size(rng, "movable_object.barrier")
         for b in range(int(rng.integers(2, 5))):
-            p = st.point(start + 16.0 + b * (size_b[0] + 0.2), lat)
+            along = start + 16.0 + b * (size_b[0] + 0.2)
+            if along + size_b[0] / 2 > end:
+                break
+            p = st.point(along, lat)
             if not all(np.hypot(*(p - q)) > 1.3 + rq for q, rq in occupied):
                 continue
             out.append(AgentTrack(f"barrier:{k0 + len(out)}", "movable_object.barrier", size_b.copy(), "static",

@@ -38,8 +38,8 @@ from beverse.data.world import (
 
 __all__ = [
     "LOCATION", "OTHER_LOCATIONS", "MAP_MASK_FILENAME", "SCENE_NAMES", "MINI_VAL_SCENES", "CATEGORIES",
-    "ATTRIBUTES", "VISIBILITY_LEVELS", "LIDAR_CHANNEL", "GenerateOptions", "GenerationReport",
-    "token", "map_expansion", "generate_dataset", "visibility_token",
+    "ATTRIBUTES", "VISIBILITY_LEVELS", "LIDAR_CHANNEL", "GenerateOptions", "GenerationReport", "OutputExistsError",
+    "token", "map_expansion", "generate_dataset", "visibility_token", "scene_name",
 ]
 
 LOCATION = "boston-seaport"
@@ -54,6 +54,8 @@ MINI_VAL_SCENES = ("scene-0103", "scene-0916")
 LIDAR_CHANNEL = "LIDAR_TOP"
 ANNOTATION_RANGE = 65.0
 """Agents are annotated within this distance (m, horizontal) of the ego, if seen by a camera or the LiDAR."""
+MIN_SEEN_PIXELS = 8
+"""An agent counts as seen by the cameras at a keyframe with at least this many visible pixels (all cameras)."""
 SEEN_HYSTERESIS = 2
 """Keyframes (0.5 s each) an annotated agent may stay unseen (see :func:`_add_annotations`)."""
 RENDER_RANGE = 140.0
@@ -284,6 +286,8 @@ class GenerateOptions:
     jpeg_quality: int = 85
     lidar_beams: int = 32
     lidar_azimuths: int = 360
+    overwrite: bool = False
+    """Replace an existing synthetic dataroot of the same version (its listed files are deleted first)."""
 
 
 @dataclass
@@ -380,11 +384,39 @@ def _depth_png(depth: np.ndarray) -> np.ndarray:
     return mm.astype(np.uint16)
 
 
+class OutputExistsError(RuntimeError):
+    """The output dataroot already holds tables of this version (and may not be replaced)."""
+
+
+def _prepare_output(out: Path, version: str, overwrite: bool) -> None:
+    """Refuse to write over existing tables unless ``overwrite``; never touch a dataroot that is not synthetic.
+
+    With ``overwrite`` the files listed in the old ``sample_data.json`` (and their depth images) are deleted, so a
+    regeneration with other settings leaves no stale files. Other content of ``out`` is kept.
+    """
+    tables = out / version
+    if not (tables / "scene.json").exists():
+        return
+    if not overwrite:
+        raise OutputExistsError(f"{tables} already holds a dataset; pass overwrite (--overwrite) to replace it")
+    scenes = json.loads((tables / "scene.json").read_text())
+    if not all(str(s.get("description", "")).startswith("SYNTHETIC") for s in scenes):
+        raise OutputExistsError(f"{tables} is not a synthetic dataset; refusing to overwrite it")
+    for sd in json.loads((tables / "sample_data.json").read_text()):
+        path = out / sd["filename"]
+        path.unlink(missing_ok=True)
+        if sd["filename"].endswith(".jpg"):
+            (out / "depth" / path.parent.name / (path.stem + ".png")).unlink(missing_ok=True)
+    for f in tables.glob("*.json"):
+        f.unlink()
+
+
 def generate_dataset(opts: GenerateOptions, progress: Callable[[int], None] | None = None) -> GenerationReport:
     """Generate the dataroot described by ``opts``; ``progress(n)`` is called after each written sample."""
     t_start = time.perf_counter()
     report = GenerationReport()
     out = Path(opts.out)
+    _prepare_output(out, opts.version, opts.overwrite)
     width, height = opts.image_size
     cameras = camera_rig(width, height)
     tables = _Tables.empty()
@@ -536,7 +568,7 @@ def _add_sample_data(tables: _Tables, sd_tok: dict, channel: str, k: int, n: int
 def _add_annotations(tables: _Tables, sim: SceneSim, frames: list[dict[int, "_AgentFrame"]], sample_toks: list[str],
                      seed: int, si: int, report: GenerationReport) -> None:
     """Instances = contiguous runs of keyframes where an agent is within ANNOTATION_RANGE of the ego and was seen
-    (a camera pixel or a LiDAR point) at most SEEN_HYSTERESIS keyframes away, so short occlusions are bridged (as
+    (MIN_SEEN_PIXELS camera pixels or a LiDAR point) at most SEEN_HYSTERESIS keyframes away, so short occlusions are bridged (as
     annotators interpolate tracks) while agents hidden for long stretches are not annotated. An agent that
     reappears after a gap gets a new instance."""
     cat_tok = {name: token("category", name) for name, _ in CATEGORIES}
@@ -545,7 +577,8 @@ def _add_annotations(tables: _Tables, sim: SceneSim, frames: list[dict[int, "_Ag
     per_sample: list[list[dict]] = [[] for _ in range(n)]
     for aid, agent in enumerate(sim.agents):
         d = np.hypot(*(agent.states[:, :2] - sim.ego[:, :2]).T)
-        seen = np.array([aid in fr and (fr[aid].visible_px > 0 or fr[aid].lidar_pts > 0) for fr in frames])
+        seen = np.array([aid in fr and (fr[aid].visible_px >= MIN_SEEN_PIXELS or fr[aid].lidar_pts > 0)
+                         for fr in frames])
         h = SEEN_HYSTERESIS
         near_seen = np.array([seen[max(0, q - h):q + h + 1].any() for q in range(n)])
         inside = (d <= ANNOTATION_RANGE) & near_seen
