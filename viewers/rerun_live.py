@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -24,7 +25,19 @@ STARTUP_TIMEOUT_S = 20.0
 
 
 def rerun_executable() -> str:
-    """The ``rerun`` CLI of the running interpreter's environment (falls back to PATH)."""
+    """The ``rerun`` binary shipped in the rerun-sdk wheel (``rerun_cli/rerun``), so that stopping the process
+    stops the server itself; else the ``rerun`` entry point beside the interpreter or on PATH (a Python wrapper
+    that runs the binary as a child)."""
+    if os.environ.get("RERUN_CLI_PATH"):
+        return os.environ["RERUN_CLI_PATH"]
+    try:
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).with_name("rerun")
+        if binary.is_file() and os.access(binary, os.X_OK):
+            return str(binary)
+    except ImportError:
+        pass
     beside = Path(sys.executable).with_name("rerun")
     if beside.is_file():
         return str(beside)
@@ -51,8 +64,10 @@ class RerunLive:
     """The web viewer at ``http://host:web_port`` fed live through the gRPC proxy at ``grpc_port``."""
 
     def __init__(self, host: str = "127.0.0.1", web_port: int = 9090, grpc_port: int = 9876,
-                 memory_limit: str = "25%", score_threshold: float = 0.3) -> None:
+                 memory_limit: str = "25%", score_threshold: float = 0.3, save_to: Path | None = None) -> None:
+        """``save_to``: also write everything streamed to this ``.rrd`` (a second sink of the same stream)."""
         self.host, self.web_port, self.grpc_port = host, web_port, grpc_port
+        self.save_to = save_to
         self.memory_limit = memory_limit
         self.score_threshold = score_threshold
         self._proc: subprocess.Popen | None = None
@@ -73,7 +88,9 @@ class RerunLive:
         cmd = [rerun_executable(), "--serve-web", "--bind", self.host, "--port", str(self.grpc_port),
                "--web-viewer-port", str(self.web_port), "--server-memory-limit", self.memory_limit]
         env = {**os.environ, "RERUN_ANALYTICS": "0"}
-        self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        # own process group: stop() ends the server and anything it started, nothing else
+        self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                                      start_new_session=True)
         try:
             _wait_port(self.host, self.grpc_port, STARTUP_TIMEOUT_S, self._proc)
             _wait_port(self.host, self.web_port, STARTUP_TIMEOUT_S, self._proc)
@@ -81,7 +98,12 @@ class RerunLive:
             self.stop()
             raise
         self._rec = rr.RecordingStream(APPLICATION_ID)
-        self._rec.connect_grpc(self.grpc_url, default_blueprint=blueprint())
+        if self.save_to is None:
+            self._rec.connect_grpc(self.grpc_url, default_blueprint=blueprint())
+        else:
+            Path(self.save_to).parent.mkdir(parents=True, exist_ok=True)
+            self._rec.set_sinks(rr.GrpcSink(self.grpc_url), rr.FileSink(str(self.save_to)),
+                                default_blueprint=blueprint())
         log_static(self._rec)
         return self
 
@@ -103,10 +125,24 @@ class RerunLive:
                 finally:
                     self._rec = None
             if self._proc is not None:
-                self._proc.terminate()
-                try:
-                    self._proc.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    self._proc.kill()
-                    self._proc.wait()
+                _end_group(self._proc)
                 self._proc = None
+
+
+def _end_group(proc: subprocess.Popen) -> None:
+    """SIGTERM the process group of ``proc`` (started with its own session), SIGKILL after 5 s."""
+    try:
+        pgid = os.getpgid(proc.pid)
+    except ProcessLookupError:
+        proc.wait()
+        return
+    for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(pgid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(timeout=wait)
+            break
+        except subprocess.TimeoutExpired:
+            continue
