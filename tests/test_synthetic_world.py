@@ -6,7 +6,6 @@ every projection from the written tables only (quaternions, calibrations, ego po
 from __future__ import annotations
 
 import json
-import math
 import sys
 import types
 from pathlib import Path
@@ -425,7 +424,8 @@ def _import_devkit():
     try:
         import sklearn.metrics  # noqa: F401
     except ImportError:  # the devkit imports sklearn at module top only for one renderer: stub it
-        sk, metrics, pairwise = (types.ModuleType(n) for n in ("sklearn", "sklearn.metrics", "sklearn.metrics.pairwise"))
+        names = ("sklearn", "sklearn.metrics", "sklearn.metrics.pairwise")
+        sk, metrics, pairwise = (types.ModuleType(n) for n in names)
         pairwise.euclidean_distances = lambda *a, **k: (_ for _ in ()).throw(NotImplementedError("sklearn stub"))
         sk.metrics, metrics.pairwise = metrics, pairwise
         sys.modules.update({"sklearn": sk, "sklearn.metrics": metrics, "sklearn.metrics.pairwise": pairwise})

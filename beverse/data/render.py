@@ -223,7 +223,8 @@ def agent_look(category: str, style: int, has_rider: bool) -> Look:
                     (_TYRE, _r((0.35, 0.65, 0.0, 0.4))))
             return Look(frame, {"side": side, "front": ends, "back": ends}, top_colour=rider)
         return Look(frame, {"side": (((200, 200, 200), _r((0.3, 0.7, 0.15, 0.4))), wheels),
-                            "front": ((_TYRE, _r((0.3, 0.7, 0.0, 0.5))),), "back": ((_TYRE, _r((0.3, 0.7, 0.0, 0.5))),)})
+                            "front": ((_TYRE, _r((0.3, 0.7, 0.0, 0.5))),),
+                            "back": ((_TYRE, _r((0.3, 0.7, 0.0, 0.5))),)})
     if category == "movable_object.trafficcone":
         band = (((246, 246, 246), _r((0.0, 1.0, 0.45, 0.62))), ((30, 30, 30), _r((0.0, 1.0, 0.0, 0.06))))
         return Look((246, 104, 20), {"side": band, "front": band, "back": band})

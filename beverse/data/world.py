@@ -957,7 +957,8 @@ def simulate_scene(world: World, scene_index: int, n_samples: int, seed: int) ->
     candidates = np.nonzero(centre_d < np.percentile(centre_d, 70))[0]
     ego_lane = int(rng.choice(candidates))
     ego_v = float(rng.uniform(7.0, 10.0))
-    ego_path, ego_s0, ego_junctions = routes.route(rng, ego_lane, float(rng.uniform(0.0, 0.6) * world.lanes[ego_lane].length),
+    ego_start_s = float(rng.uniform(0.0, 0.6) * world.lanes[ego_lane].length)
+    ego_path, ego_s0, ego_junctions = routes.route(rng, ego_lane, ego_start_s,
                                     ego_v * duration + 40.0)
     pts = ego_path.points
     margin = 110.0
@@ -1105,7 +1106,8 @@ def simulate_scene(world: World, scene_index: int, n_samples: int, seed: int) ->
             size = _sample_size(rng, "vehicle.bicycle", has_rider=False)
             kerbside.append((p, float(size[1]) / 2))
             static_tracks.append(AgentTrack(f"bike:{len(static_tracks)}", "vehicle.bicycle", size, "parked",
-                                            _static_states(n_samples, p[0], p[1], axis_yaw + float(rng.normal(0, 0.04))),
+                                            _static_states(n_samples, p[0], p[1],
+                                                           axis_yaw + float(rng.normal(0, 0.04))),
                                             False, int(rng.integers(0, 1 << 16))))
 
     # pedestrians: walking on the sidewalk graph (a third of them starting on a crossing), some standing

@@ -224,7 +224,8 @@ def map_expansion(world: World) -> dict:
                                   "from_edge_line_token": from_line, "to_edge_line_token": to_line,
                                   "left_lane_divider_segments": segments(left_lat),
                                   "right_lane_divider_segments": segments(right_lat)})
-        mb.arcline[t] = [{"start_pose": _round([*ln.start, ln.heading], 4), "end_pose": _round([*ln.end, ln.heading], 4),
+        mb.arcline[t] = [{"start_pose": _round([*ln.start, ln.heading], 4),
+                          "end_pose": _round([*ln.end, ln.heading], 4),
                           "shape": "LSL", "radius": 999.0, "segment_length": [0.0, round(ln.length, 4), 0.0]}]
     incoming: dict[int, list[str]] = {ln.index: [] for ln in world.lanes}
     for c in world.connectors:
@@ -568,9 +569,9 @@ def _add_sample_data(tables: _Tables, sd_tok: dict, channel: str, k: int, n: int
 def _add_annotations(tables: _Tables, sim: SceneSim, frames: list[dict[int, "_AgentFrame"]], sample_toks: list[str],
                      seed: int, si: int, report: GenerationReport) -> None:
     """Instances = contiguous runs of keyframes where an agent is within ANNOTATION_RANGE of the ego and was seen
-    (MIN_SEEN_PIXELS camera pixels or a LiDAR point) at most SEEN_HYSTERESIS keyframes away, so short occlusions are bridged (as
-    annotators interpolate tracks) while agents hidden for long stretches are not annotated. An agent that
-    reappears after a gap gets a new instance."""
+    (MIN_SEEN_PIXELS camera pixels or a LiDAR point) at most SEEN_HYSTERESIS keyframes away, so short occlusions
+    are bridged (as annotators interpolate tracks) while agents hidden for long stretches are not annotated. An
+    agent that reappears after a gap gets a new instance."""
     cat_tok = {name: token("category", name) for name, _ in CATEGORIES}
     attr_tok = {name: token("attribute", name) for name, _ in ATTRIBUTES}
     n = len(sample_toks)
@@ -610,7 +611,8 @@ def _add_annotations(tables: _Tables, sim: SceneSim, frames: list[dict[int, "_Ag
                         "rotation": _yaw_quaternion(float(yaw)), "prev": ann[i - 1] if i > 0 else "",
                         "next": ann[i + 1] if i + 1 < len(ks) else "", "num_lidar_pts": f.lidar_pts,
                         "num_radar_pts": 0})
-                    report.annotations_per_class[agent.category] = report.annotations_per_class.get(agent.category, 0) + 1
+                    counts = report.annotations_per_class
+                    counts[agent.category] = counts.get(agent.category, 0) + 1
                 run += 1
             k = k1
     for rows in per_sample:
