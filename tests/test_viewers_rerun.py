@@ -46,7 +46,7 @@ def _values(batches, column: str) -> list:
     return vals
 
 
-def check_content(path: Path, n_frames: int) -> None:
+def check_content(path: Path, n_frames: int, gt_per_frame: int | None = 2) -> None:
     cols = _columns(path)
     for cam in CAMERA_NAMES:
         ent = f"/world/ego/cameras/{cam}"
@@ -56,7 +56,9 @@ def check_content(path: Path, n_frames: int) -> None:
     pred = _values(cols["/world/ego/pred_boxes"], "Boxes3D:centers")
     assert len(pred) == n_frames and all(len(v) > 0 for v in pred)
     gt = _values(cols["/world/ego/gt_boxes"], "Boxes3D:centers")
-    assert [len(v) for v in gt] == [2] * n_frames
+    assert len(gt) == n_frames and all(len(v) > 0 for v in gt)
+    if gt_per_frame is not None:
+        assert [len(v) for v in gt] == [gt_per_frame] * n_frames
     pts = _values(cols["/world/ego/lifted_points"], "Points3D:positions")
     assert len(pts) == n_frames and all(len(v) >= 6 * 8 * 22 for v in pts)  # >= the most likely bin per pixel
     for layer in ("det/det_heatmap", "map/map_pred", "map/map_gt", "map/map_diff", "motion/motion_instances",
