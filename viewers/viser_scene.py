@@ -162,7 +162,8 @@ class SceneDrawer:
                                           image=cam.image, format="jpeg", jpeg_quality=85,
                                           wxyz=tuple(matrix_to_wxyz(cam.cam_to_ego[:3, :3])),
                                           position=tuple(cam.cam_to_ego[:3, 3].astype(float)),
-                                          color=(40, 40, 40), visible=view.show_cameras)
+                                          color=(40, 40, 40), visible=view.show_cameras, cast_shadow=False,
+                                          receive_shadow=False)
 
     def _draw_boxes(self, frame: StudioFrame, view: ViewState) -> None:
         self._clear_labels()
@@ -204,7 +205,7 @@ class SceneDrawer:
                 rgb = img.at(0)
             x0, x1, y0, y1 = img.extent
             self.scene.add_image(f"/bev/{layer.value}", rgba_layer(layer, rgb), render_width=x1 - x0,
-                                 render_height=y1 - y0, format="png",
+                                 render_height=y1 - y0, format="png", cast_shadow=False, receive_shadow=False,
                                  position=((x0 + x1) / 2, (y0 + y1) / 2, LAYER_HEIGHT[layer]),
                                  visible=layer in visible)
 
