@@ -28,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--quick", action="store_true", help="tiny sizes, 1 repetition (smoke test)")
         p.add_argument("--reps", type=int, default=None, help="timed repetitions (default per benchmark)")
         p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+        p.add_argument("--save", default=None, metavar="PATH", help="also write the result object to PATH (JSON)")
         importlib.import_module(module).add_arguments(p)
 
 

@@ -137,6 +137,14 @@ def print_json(obj: dict[str, Any]) -> None:
     stream.flush()
 
 
+def save_result(res: dict[str, Any], args: Any) -> None:
+    """Write the result object to ``--save PATH`` (if given) as JSON."""
+    path = getattr(args, "save", None)
+    if path:
+        with open(path, "w") as f:
+            json.dump(res, f, indent=1, default=_jsonable)
+
+
 def _jsonable(x: Any) -> Any:
     if isinstance(x, torch.Tensor):
         return x.tolist()
@@ -149,7 +157,9 @@ def table(headers: list[str], rows: list[list[Any]]) -> str:
     """A GitHub-markdown table (numbers right-aligned)."""
     def cell(v: Any) -> str:
         if isinstance(v, float):
-            return f"{v:.3g}" if abs(v) < 1e-2 or abs(v) >= 1e4 else f"{v:.4g}" if abs(v) < 100 else f"{v:.1f}"
+            if abs(v) >= 1e4:
+                return f"{v:.0f}"
+            return f"{v:.3g}" if abs(v) < 1e-2 else f"{v:.4g}" if abs(v) < 100 else f"{v:.1f}"
         return str(v)
 
     lines = ["| " + " | ".join(headers) + " |",

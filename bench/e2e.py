@@ -16,15 +16,16 @@ Random weights (eval mode), random images on the nuScenes-like rig of :mod:`beve
 from __future__ import annotations
 
 import argparse
-import copy
+import ast
+import contextlib
 import statistics
 import time
 from dataclasses import replace
-from typing import Any, Callable
+from typing import Any
 
 import torch
 
-from bench.common import machine, peak_rss_mib, print_json, table
+from bench.common import save_result, machine, peak_rss_mib, print_json, table
 from beverse.config import PRESETS, BEVGrid, get_config
 from beverse.info import count_flops
 from beverse.model.beverse import BEVerse, StageOutputs, camera_geometry
@@ -104,6 +105,16 @@ def max_diff(a: Any, b: Any) -> float:
     return 0.0
 
 
+def max_abs(a: Any) -> float:
+    if isinstance(a, torch.Tensor):
+        return float(a.double().abs().max()) if a.numel() else 0.0
+    if isinstance(a, dict):
+        return max((max_abs(v) for v in a.values()), default=0.0)
+    if isinstance(a, (list, tuple)):
+        return max((max_abs(v) for v in a), default=0.0)
+    return 0.0
+
+
 def redecode(model: BEVerse, base: StageOutputs, task: str, grid: BEVGrid) -> tuple[float, StageOutputs]:
     """Re-run one task on ``grid`` from the cached present BEV / shared feature; returns (seconds, outputs)."""
     out = StageOutputs(present_bev=base.present_bev, shared_feature=base.shared_feature,
@@ -113,8 +124,66 @@ def redecode(model: BEVerse, base: StageOutputs, task: str, grid: BEVGrid) -> tu
     return time.perf_counter() - t0, out
 
 
+def head_flops(cfg: Any) -> dict[str, float]:
+    """GFLOPs of the multi-task head per part (shared encoder, each task's sampler + encoder + decoder), on ``meta``."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.device("meta"):
+        model = BEVerse(cfg).eval()
+        grid = cfg.view_transformer.grid
+        present = torch.zeros(1, cfg.view_transformer.context_channels, grid.nx[1], grid.nx[0])
+    out = StageOutputs(present_bev=present)
+    res: dict[str, float] = {}
+    with torch.no_grad():
+        with FlopCounterMode(display=False) as fc:
+            out.shared_feature = model.pts_bbox_head.encode_shared(present)
+        if cfg.head.shared_feature:
+            res["task_encoder"] = fc.get_total_flops() / 1e9
+        for task in cfg.head.tasks:
+            with FlopCounterMode(display=False) as fc:
+                model.decode(out, tasks=(task,))
+            res[task] = fc.get_total_flops() / 1e9
+    return res
+
+
 def _stats(xs: list[float]) -> dict[str, float]:
     return {"min": min(xs), "median": statistics.median(xs), "reps": len(xs)}
+
+
+def apply_overrides(cfg: Any, overrides: list[str]) -> Any:
+    """``["head.motion.n_future=2", ...]`` -> a derived config (``dataclasses.replace`` along the dotted path; values
+    are Python literals). The name gets the overrides appended."""
+    for item in overrides:
+        path, _, text = item.partition("=")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        keys = path.strip().split(".")
+
+        def set_in(obj: Any, ks: list[str]) -> Any:
+            if not hasattr(obj, ks[0]):
+                raise SystemExit(f"--set {item}: {type(obj).__name__} has no field {ks[0]!r}")
+            if len(ks) == 1:
+                return replace(obj, **{ks[0]: value})
+            return replace(obj, **{ks[0]: set_in(getattr(obj, ks[0]), ks[1:])})
+
+        cfg = set_in(cfg, keys)
+    if overrides:
+        cfg = replace(cfg, name=cfg.name + "[" + ",".join(overrides) + "]")
+    return cfg
+
+
+def keep_pooling_fp32(model: BEVerse) -> None:
+    """Under autocast the context arrives in bf16 while the depth stays fp32 (softmax), and the sparse-CSR matmul has
+    no bf16 kernel: run the pooling in fp32 (bench-local wrapper; the model code is unchanged)."""
+    splat = model.transformer.splat
+
+    def splat_fp32(depth: torch.Tensor, context: torch.Tensor, cams: Any) -> torch.Tensor:
+        with torch.autocast("cpu", enabled=False):
+            return splat(depth.float(), context.float(), cams)
+
+    model.transformer.splat = splat_fp32  # type: ignore[method-assign]
 
 
 def quick_config(name: str):
@@ -125,11 +194,14 @@ def quick_config(name: str):
     return replace(cfg, name=f"{name}-quick", image_encoder=replace(cfg.image_encoder, image_size=size))
 
 
-def run_preset(name: str, reps: int, warmup: int, quick: bool = False) -> dict[str, Any]:
-    cfg = quick_config(name) if quick else get_config(name)
+def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast: str | None = None,
+               overrides: list[str] | None = None) -> dict[str, Any]:
+    cfg = apply_overrides(quick_config(name) if quick else get_config(name), overrides or [])
     torch.manual_seed(0)
     model = BEVerse(cfg).eval()
     batch = random_batch(cfg)
+    if autocast:
+        keep_pooling_fp32(model)
     if quick:  # smoke test: one rep of a randomly initialised preset, no warm-up
         warmup = 0
     full_t: list[dict[str, float]] = []
@@ -137,7 +209,8 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False) -> dict[s
     full_total, stream_total = [], []
     ref: StageOutputs | None = None
     stream: StageOutputs | None = None
-    with torch.inference_mode():
+    amp = (torch.autocast("cpu", dtype=getattr(torch, autocast)) if autocast else contextlib.nullcontext())
+    with torch.inference_mode(), amp:
         for i in range(warmup + reps):
             t0 = time.perf_counter()
             full = model(batch)
@@ -167,6 +240,14 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False) -> dict[s
             _, same = redecode(model, stream, task, grids[task])
             redec_check[task] = max_diff(same.outputs[task], stream.outputs[task])
 
+    autocast_check = None
+    if autocast:  # accuracy of the reduced-precision run against fp32, relative to each output's magnitude
+        with torch.inference_mode():
+            ref32 = model(batch)
+        autocast_check = {"present_bev_max_abs_diff": max_diff(ref.present_bev, ref32.present_bev),
+                          "present_bev_max_abs": float(ref32.present_bev.abs().max()),
+                          "outputs_max_abs_diff": max_diff(ref.outputs, ref32.outputs),
+                          "outputs_max_abs": max_abs(ref32.outputs)}
     stages = list(dict.fromkeys(k for d in full_t + stream_t for k in d))
     per_stage = {k: {"recompute_all": _stats([d.get(k, 0.0) for d in full_t]),
                      "streaming": _stats([d.get(k, 0.0) for d in stream_t])} for k in stages}
@@ -190,16 +271,18 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False) -> dict[s
         "redecode_s": redec_stats, "redecode_slowest_task": slowest,
         "redecode_fraction": redec_stats[slowest]["median"] / frame["median"],
         "gflops": {k: v for k, v in flops.items()}, "gflops_streaming": stream_gflops,
+        "gflops_heads": head_flops(cfg),
         "gflops_per_s_streaming": stream_gflops / frame["median"],
         "checks": {"streaming_vs_recompute_present_bev": max_diff(stream.present_bev, ref.present_bev),
                    "streaming_vs_recompute_outputs": max_diff(stream.outputs, ref.outputs),
                    "redecode_same_grid": redec_check,
                    "redecode_max_abs_diff": max(redec_check.values(), default=0.0)},
-        "peak_rss_mib": peak_rss_mib(),
+        "peak_rss_mib": peak_rss_mib(), "autocast": autocast, "autocast_vs_fp32": autocast_check,
         "params": model.trainable_parameters(),
     }
+    # the goals are set for the nano preset on 2 cores; other presets report the same numbers without a verdict
     res["goals"] = {k: {"goal": g, "value": res[k], "met": (res[k] <= g if k != "streaming_speedup" else res[k] >= g)}
-                    for k, g in GOALS.items()}
+                    for k, g in GOALS.items()} if cfg.name.startswith("nano") else {}
     return res
 
 
@@ -210,31 +293,49 @@ def render(r: dict[str, Any]) -> str:
                      v["streaming"]["min"] * 1e3, v["streaming"]["median"] * 1e3])
     rows.append(["**network total**", r["recompute_all_s"]["min"] * 1e3, r["recompute_all_s"]["median"] * 1e3,
                  r["streaming_s"]["min"] * 1e3, r["streaming_s"]["median"] * 1e3])
-    lines = [f"### {r['config']} ({r['reps']} reps after {r['warmup']} warm-up; {r['params']:,} params; "
+    lines = [f"### {r['config']}{' (autocast ' + r['autocast'] + ')' if r.get('autocast') else ''} ({r['reps']} reps after {r['warmup']} warm-up; {r['params']:,} params; "
              f"peak RSS {r['peak_rss_mib']:.0f} MiB)\n",
              table(["stage (ms)", f"recompute-all ({r['images_recompute_all']} img) min", "median",
                     "streaming (6 img) min", "median"], rows), ""]
     g = r["gflops"]
     lines.append("GFLOPs (2 per MAC, recompute-all): " + ", ".join(f"{k} {v:.1f}" for k, v in g.items())
-                 + f"; streaming {r['gflops_streaming']:.1f} ({r['gflops_per_s_streaming']:.0f} GFLOP/s achieved)")
+                 + f"; streaming {r['gflops_streaming']:.1f} ({r['gflops_per_s_streaming']:.0f} GFLOP/s achieved); heads by "
+                 "part: " + ", ".join(f"{k} {v:.2f}" for k, v in r.get("gflops_heads", {}).items()))
     lines.append("")
     lines.append(table(["re-decode after a grid change (ms)", "min", "median", "fraction of streaming frame"],
                        [[t, v["min"] * 1e3, v["median"] * 1e3, v["median"] / r["frame_s"]]
                         for t, v in r["redecode_s"].items()]))
     lines.append("")
-    gl = r["goals"]
-    lines.append("goals: " + "; ".join(f"{k} = {v['value']:.3g} (goal {'<=' if k != 'streaming_speedup' else '>='} "
-                                       f"{v['goal']}: {'met' if v['met'] else 'MISSED'})" for k, v in gl.items()))
+    gl = r["goals"] if str(r["config"]).startswith("nano") else {}
+    if gl:
+        lines.append("goals: " + "; ".join(f"{k} = {v['value']:.3g} (goal {'<=' if k != 'streaming_speedup' else '>='} "
+                                           f"{v['goal']}: {'met' if v['met'] else 'MISSED'})" for k, v in gl.items()))
+    else:
+        lines.append(f"frame_s {r['frame_s']:.3g} s, streaming_speedup {r['streaming_speedup']:.3g}, redecode_fraction "
+                     f"{r['redecode_fraction']:.3g} (the goals are for nano)")
     c = r["checks"]
     lines.append(f"checks: streaming vs recompute-all max |diff| present BEV {c['streaming_vs_recompute_present_bev']:.2g}, "
                  f"outputs {c['streaming_vs_recompute_outputs']:.2g}; re-decode on the same grid "
                  f"{c['redecode_max_abs_diff']:.2g}; post-processing (streaming) {r['postprocess_s']['streaming'] * 1e3:.1f} ms")
+    if r.get("autocast_vs_fp32"):
+        a = r["autocast_vs_fp32"]
+        lines.append(f"{r['autocast']} vs fp32: present BEV max |diff| {a['present_bev_max_abs_diff']:.3g} (max |x| "
+                     f"{a['present_bev_max_abs']:.3g}), outputs {a['outputs_max_abs_diff']:.3g} (max |x| {a['outputs_max_abs']:.3g})")
     return "\n".join(lines)
+
+
+def render_all(res: dict[str, Any]) -> str:
+    return (f"## End to end (machine {res['machine']['cpu']}, {res['machine']['torch_threads']} threads)\n\n"
+            + "\n\n".join(render(r) for r in res["results"]))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default="nano", help="comma list of presets: " + ", ".join(PRESETS))
     p.add_argument("--warmup", type=int, default=None, help="untimed runs first (default 1 for nano, 0 otherwise)")
+    p.add_argument("--autocast", default=None, choices=["bfloat16"],
+                   help="run under torch.autocast('cpu', dtype) (AMX/AVX512-BF16 CPUs); reports the error vs fp32")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                   help="derive the config, e.g. --set head.motion.n_future=2 (repeatable; for proposals)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -244,14 +345,15 @@ def main(args: argparse.Namespace) -> int:
         heavy = not name.startswith("nano")
         reps = 1 if args.quick else (args.reps or (1 if heavy else 5))
         warmup = args.warmup if args.warmup is not None else (0 if heavy else 1)
-        results.append(run_preset(name, reps, warmup, quick=args.quick))
+        results.append(run_preset(name, reps, warmup, quick=args.quick, autocast=args.autocast,
+                                  overrides=args.set))
     head = results[0]
     res = {"bench": "e2e", "quick": bool(args.quick), "machine": machine(), "results": results,
            "config": head["config"], "frame_s": head["frame_s"], "streaming_speedup": head["streaming_speedup"],
            "redecode_fraction": head["redecode_fraction"], "goals": head["goals"]}
+    save_result(res, args)
     if args.json:
         print_json(res)
     else:
-        print(f"## End to end (machine {res['machine']['cpu']}, {res['machine']['torch_threads']} threads)\n")
-        print("\n\n".join(render(r) for r in results))
+        print(render_all(res))
     return 0

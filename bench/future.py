@@ -31,7 +31,7 @@ from typing import Any
 
 import torch
 
-from bench.common import machine, peak_rss_mib, print_json, reset_peak_rss, rss_mib, table
+from bench.common import save_result, machine, peak_rss_mib, print_json, reset_peak_rss, rss_mib, table
 
 VARIANTS = {
     "iterative_flow": ("iterative_flow", 1),
@@ -190,18 +190,29 @@ def main(args: argparse.Namespace) -> int:
            "memory_ratio_iterflow_vs_fiery": ratios[head_shape]["memory_ratio_iterflow_vs_fiery"] if head_shape else None,
            "time_ratio_iterflow_vs_fiery": ratios[head_shape]["time_ratio_iterflow_vs_fiery"] if head_shape else None,
            "paper_memory_ratio": 12.0 / 22.0}
+    save_result(res, args)
     if args.json:
         print_json(res)
         return 0
-    print(f"## Motion decoder training step ({reps} timed steps per variant, each variant in a fresh process)\n")
-    print(table(["shape", "variant", "predictor params", "GFLOP fwd+bwd", "min s", "median s", "RSS before MiB",
-                 "peak RSS MiB", "peak - before MiB"],
-                [[r["shape"] + f" ({r['shape_desc']})", r["variant"], f"{r['predictor_params']:,}", r["gflop_step"],
-                  r["min_s"], r["median_s"], r["rss_before_mib"], r["peak_rss_mib"], r["peak_delta_mib"]] for r in rows]))
-    for name, rr in ratios.items():
-        print(f"\n{name}: memory (peak - before) iterative_flow / fiery = {rr['memory_ratio_iterflow_vs_fiery']:.2f} "
-              f"(paper, whole model on GPU: {12 / 22:.2f}); time ratio {rr['time_ratio_iterflow_vs_fiery']:.2f}")
+    print(render(res))
     return 0
+
+
+def render(res: dict[str, Any]) -> str:
+    rows = res["results"]
+    lines = [f"## Motion decoder training step ({res['reps']} timed steps per variant, each variant in a fresh "
+             f"process; {res['machine']['torch_threads']} threads)\n",
+             table(["shape", "variant", "predictor params", "GFLOP fwd+bwd", "min s", "median s", "RSS before MiB",
+                    "peak RSS MiB", "peak - before MiB"],
+                   [[r["shape"] + f" ({r['shape_desc']})", r["variant"], f"{r['predictor_params']:,}", r["gflop_step"],
+                     r["min_s"], r["median_s"], r["rss_before_mib"], r["peak_rss_mib"], r["peak_delta_mib"]]
+                    for r in rows])]
+    for name, rr in res["ratios"].items():
+        m = rr["memory_ratio_iterflow_vs_fiery"]
+        lines.append(f"\n{name}: memory (peak - before) iterative_flow / fiery = "
+                     f"{'n/a' if m is None else f'{m:.2f}'} (paper, whole model on GPU: {12 / 22:.2f}); "
+                     f"time ratio {rr['time_ratio_iterflow_vs_fiery']:.2f}")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

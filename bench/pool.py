@@ -24,7 +24,7 @@ from typing import Any, Callable
 
 import torch
 
-from bench.common import Timing, interleaved, machine, print_json, table
+from bench.common import save_result, interleaved, machine, print_json, table
 from beverse.config import DET_GRID, BEVGrid, ViewTransformerConfig
 from beverse.model.view_transformer import CameraGeometry, TransformerLSS, frustum_to_ego
 from beverse.testing import nuscenes_like_rig
@@ -248,7 +248,8 @@ def run_shape(shape: PoolShape, reps: int, frames: int = 1, backward: bool = Tru
 
 
 def render(res: dict[str, Any]) -> str:
-    lines = []
+    lines = [f"## BEV pooling ({res['reps']} reps, min and median; machine {res['machine']['cpu']}, "
+             f"{res['machine']['torch_threads']} threads)"]
     for r in res["shapes"]:
         lines.append(f"\n### {r['shape']}: {r['frames']} frame(s) x {r['cameras']} cams x {r['depth_bins']} depths x "
                      f"{r['feature_hw'][0]}x{r['feature_hw'][1]}, {r['channels']} ch -> {r['grid'][0]}x{r['grid'][1]} "
@@ -288,10 +289,9 @@ def main(args: argparse.Namespace) -> int:
                                        if m in s[p]) for m in head["forward"]},
            "goal_speedup": 30.0}
     res["goal_met"] = res["speedup_vs_cumsum"] >= res["goal_speedup"]
+    save_result(res, args)
     if args.json:
         print_json(res)
     else:
-        print(f"## BEV pooling ({reps} reps, min and median; machine {res['machine']['cpu']}, "
-              f"{res['machine']['torch_threads']} threads)")
         print(render(res))
     return 0

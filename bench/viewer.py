@@ -23,14 +23,13 @@ import socket
 import tempfile
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from bench.common import Timing, machine, print_json, table
+from bench.common import save_result, Timing, machine, print_json, table
 
 VIEWER_MODULES: dict[str, bool] = {}
 try:
@@ -154,7 +153,7 @@ def bench_viser(frame: Any, reps: int) -> dict[str, Any]:
             no_client.samples.append(time.perf_counter() - t0)
         client = _ViserClient(port)
         time.sleep(0.5)  # let the initial scene state arrive
-        connected, received, nbytes, draw_only = Timing(), Timing(), [], Timing()
+        received, nbytes, draw_only = Timing(), [], Timing()
         ok = True
         for i in range(max(1, reps)):
             name = f"/bench/sentinel_{i}"
@@ -274,19 +273,26 @@ def main(args: argparse.Namespace) -> int:
            "build_frame_ms": d["build_frame_ms"]["median"],
            "viser_push_ms": d.get("viser", {}).get("received_by_client_ms", {}).get("median"),
            "rerun_log_ms": d.get("rerun", {}).get("memory_sink_ms", {}).get("median")}
+    save_result(res, args)
     if args.json:
         print_json(res)
         return 0
-    print(f"## Viewer push ({args.config}, {reps} reps, min and median)\n")
+    print(render(res))
+    return 0
+
+
+def render(res: dict[str, Any]) -> str:
     rows = []
-    for name, r in results.items():
+    for name, r in res["loads"].items():
         c = r["counts"]
         desc = (f"{name}: {c['points']} pts, {c['pred_boxes_shown']}/{c['pred_boxes']} boxes, "
                 f"{c['bev_images']} BEV images ({c['bev_pixels']:,} px), {c['cameras']} cams")
-        rows.append([desc, "build_frame", *(r["build_frame_ms"][k] for k in ("min", "median")), ""])
+        rows.append([desc, "build_frame (incl. post-processing)", *(r["build_frame_ms"][k] for k in ("min", "median")),
+                     ""])
         if "viser" in r:
             v = r["viser"]
-            rows.append(["", "viser draw (no client)", v["draw_no_client_ms"]["min"], v["draw_no_client_ms"]["median"], ""])
+            rows.append(["", "viser draw (no client)", v["draw_no_client_ms"]["min"], v["draw_no_client_ms"]["median"],
+                         ""])
             rows.append(["", "viser draw + received by 1 ws client", v["received_by_client_ms"]["min"],
                          v["received_by_client_ms"]["median"], f"{v['bytes_per_frame'] / 1e6:.2f} MB"])
         if "rerun" in r:
@@ -300,5 +306,5 @@ def main(args: argparse.Namespace) -> int:
                              rr_["live_grpc_ms"]["median"], ""])
             elif "live_grpc_error" in rr_:
                 rows.append(["", "rerun live: " + rr_["live_grpc_error"][:80], "", "", ""])
-    print(table(["frame", "step", "min ms", "median ms", "size"], rows))
-    return 0
+    return (f"## Viewer push ({res['config']}, {res['reps']} reps, {res['machine']['torch_threads']} threads, "
+            f"min and median)\n\n" + table(["frame", "step", "min ms", "median ms", "size"], rows))
