@@ -114,6 +114,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ImageNet backbone weights (official Swin release, or torchvision ResNet), non-strict")
     parser.add_argument("--cbgs", action="store_true", help="CBGS class-balanced resampling of the train set")
     parser.add_argument("--log-every", type=int, default=10, help="iterations per log line")
+    parser.add_argument("--save-every", type=int, default=0,
+                        help="also write OUT/latest.pth every N iterations (0: only at epoch ends and the end)")
     parser.add_argument("--official-init", action="store_true",
                         help="keep the official effective init (quirk 20: the -2.19 heatmap / centerness priors are "
                              "never applied upstream); by default they are applied when training from scratch")
@@ -621,6 +623,10 @@ class Trainer:
                         window = LogWindow()
                     if self.iteration % self.iters_per_epoch == 0:
                         self.save(self.out / f"epoch_{self.iteration // self.iters_per_epoch}.pth")
+                        self.save(self.out / LATEST)
+                        saved_at = self.iteration
+                        self._barrier()
+                    elif getattr(self.args, "save_every", 0) and self.iteration % self.args.save_every == 0:
                         self.save(self.out / LATEST)
                         saved_at = self.iteration
                         self._barrier()
