@@ -6,6 +6,7 @@ thread instead. Every server binds the given host (loopback by default).
 from __future__ import annotations
 
 import ipaddress
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -63,8 +64,12 @@ def build_studio(model: BEVerse, dataset: SampleSource, options: ServerOptions, 
     live = None
     links = ViewerLinks()
     if options.rerun_port is not None:
-        live = RerunLive(options.host, options.rerun_port, options.rerun_grpc_port).start()
-        links.rerun = live.viewer_url
+        try:
+            live = RerunLive(options.host, options.rerun_port, options.rerun_grpc_port).start()
+            links.rerun = live.viewer_url
+        except (OSError, RuntimeError, TimeoutError) as exc:  # e.g. a port in use: run without the rerun viewer
+            print(f"WARNING: the rerun web viewer did not start ({exc}); continuing without it", file=sys.stderr)
+            live = None
     studio = Studio(session, RecordingStore(options.recordings), live, links, dataset_label)
     viser_app = None
     if options.viser_port is not None:

@@ -197,6 +197,21 @@ def test_two_clients_do_not_share_state(tab, studio_viser):
         client_b.close()
 
 
+def test_play_advances_the_sample(tab, studio_viser):
+    client, view = tab
+    start_token = view.current_token()
+    frames = view.frames_received
+    client.set_value("play", True)
+    import time
+
+    t0 = time.monotonic()
+    while view.frames_received < frames + 2 and time.monotonic() - t0 < 300:
+        time.sleep(0.1)
+    _change(client, view, "play", False)
+    assert view.frames_received >= frames + 2
+    assert view.current_token() != start_token
+
+
 def test_share_exports_offline_html(tab):
     client, view = tab
     start = len(client.messages)
