@@ -116,6 +116,7 @@ def machine() -> dict[str, Any]:
     except OSError:
         pass
     return {"cpu": model, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(default: active)"),
             "loadavg_start": _LOAD_AT_IMPORT, "loadavg_end": [round(x, 2) for x in os.getloadavg()],
             "torch": torch.__version__, "capability": torch.backends.cpu.get_cpu_capability(),
             "python": platform.python_version()}

@@ -29,7 +29,8 @@ def main(paths: list[str]) -> int:
             res = json.load(f)
         m = res.get("machine", {})
         print(render(res))
-        print(f"\n(load average 1/5/15 min at start {m.get('loadavg_start')}, at end {m.get('loadavg_end')})\n")
+        print(f"\n(load average 1/5/15 min at start {m.get('loadavg_start')}, at end {m.get('loadavg_end')}; "
+              f"OMP_WAIT_POLICY {m.get('omp_wait_policy', '(default: active)')})\n")
     return 0
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,9 +15,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_bench(*args: str, timeout: float = 300.0) -> dict:
-    # one thread: a quick smoke run is latency-bound, and 2 OpenMP threads on 2 busy cores are far slower
+    # one thread, passive OpenMP waiting: 2 spinning OpenMP threads on 2 cores shared with other processes are up to
+    # 20x slower (bench/README.md)
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
     proc = subprocess.run([sys.executable, "-m", "beverse", "bench", *args, "--quick", "--json", "--threads", "1"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+                          cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     lines = [l for l in proc.stdout.splitlines() if l.strip()]
     assert len(lines) == 1, f"expected exactly one JSON line on stdout, got {len(lines)}: {proc.stdout[:500]}"
