@@ -3,7 +3,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+# OpenMP threads that spin while waiting burn the other core whenever anything else runs on these small machines
+# (measured: a nano streaming frame 2.4-5.9 s with the default policy under load, 0.82 s with PASSIVE; bench/README).
+# Must be set before torch is imported; a user's own setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 # sub-command -> (module implementing add_arguments(parser) and main(args) -> int, help)
 COMMANDS: dict[str, tuple[str, str]] = {
