@@ -1,22 +1,29 @@
 """The FastAPI application: JSON API under ``/api`` (OpenAPI at ``/docs``) and the landing page at ``/``.
 
 Every model call is awaited on the studio's worker thread, so no request blocks the event loop. Domain errors map
-to 4xx with a message (unknown token 404, bad camera / pixel / grid 422); anything unexpected is a 500 JSON reply
-and the server keeps running.
+to 4xx with a message (unknown token 404, bad camera / pixel / grid 422, a sample whose files are missing or corrupt
+422 naming the file, a body over :data:`MAX_BODY_BYTES` 413, a full disk while recording 507); anything unexpected
+is a 500 JSON reply and the server keeps running.
 """
 from __future__ import annotations
 
 import asyncio
+import errno
+import json
 import logging
+import math
+from typing import Any
 
 import cv2
 import numpy as np
 from fastapi import FastAPI, Query, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 
 from beverse.config import CAMERA_NAMES
 from app import schemas
-from app.dataset_view import UnknownToken
+from app.dataset_view import UnknownToken, UnusableSample
 from app.grids import MAX_CELLS, MIN_CELLS_PER_AXIS, GridError, GridsUpdate, TaskGrid, to_bev_grid, validate_grid
 from app.landing import landing_html
 from app.recordings import RecordingNotFound
@@ -29,6 +36,11 @@ from viewers.frame import BevLayer
 
 log = logging.getLogger("beverse.studio")
 TITLE = "BEVerse Studio"
+MAX_BODY_BYTES = 1 << 20
+"""Largest request body accepted (the biggest real body, a predict with every task grid, is under 1 KiB)."""
+MAX_ECHO_CHARS = 200
+"""Validation errors echo at most this much of the offending input."""
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
 class InvalidRequest(ValueError):
@@ -43,12 +55,131 @@ class LayerNotAvailable(LookupError):
         return str(self.args[0])
 
 
+class RecordingFailed(RuntimeError):
+    """The recording could not be written (``status`` 507 when the disk is full)."""
+
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
 def _error(status: int, message: str) -> JSONResponse:
     return JSONResponse(status_code=status, content={"detail": message})
 
 
-def create_app(studio: Studio) -> FastAPI:
-    app = FastAPI(title=TITLE, description="BEVerse (multi-camera BEV perception and prediction), live.")
+def _json_safe(obj: Any) -> Any:
+    """``obj`` with non-finite floats as strings and long strings cut (a validation error echoes the input)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    if isinstance(obj, str):
+        return obj if len(obj) <= MAX_ECHO_CHARS else obj[:MAX_ECHO_CHARS] + f"... ({len(obj)} chars)"
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        out = [_json_safe(v) for v in obj[:20]]
+        return out + [f"... ({len(obj)} items)"] if len(obj) > 20 else out
+    return obj
+
+
+def _validation_detail(exc: RequestValidationError) -> list[dict[str, Any]]:
+    errors = []
+    for e in exc.errors():
+        e = dict(e)
+        e.pop("url", None)
+        if "input" in e:
+            inp = e["input"]
+            text = inp if isinstance(inp, (str, int, float, bool, type(None))) else None
+            if text is None:  # a big object: a short JSON-ish echo only
+                try:
+                    text = json.dumps(jsonable_encoder(inp), default=str)[:MAX_ECHO_CHARS]
+                except (TypeError, ValueError):
+                    text = repr(inp)[:MAX_ECHO_CHARS]
+            e["input"] = text
+        errors.append(e)
+    return _json_safe(jsonable_encoder(errors, custom_encoder={BaseException: str}))
+
+
+class BodySizeLimit:
+    """ASGI middleware: refuse request bodies over ``max_bytes`` with 413, whether announced by Content-Length or
+    streamed (chunked); the body is read at most ``max_bytes`` + one chunk far."""
+
+    def __init__(self, app: Any, max_bytes: int = MAX_BODY_BYTES) -> None:
+        self.app, self.max_bytes = app, max_bytes
+
+    async def _refuse(self, send: Any, status: int, message: str) -> None:
+        body = json.dumps({"detail": message}).encode()
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": body})
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        length = headers.get(b"content-length")
+        if length is not None:
+            try:
+                announced = int(length)
+            except ValueError:
+                await self._refuse(send, 400, "invalid Content-Length header")
+                return
+            if announced > self.max_bytes:
+                await self._refuse(send, 413, f"request body of {announced} bytes is over the limit of "
+                                              f"{self.max_bytes} bytes")
+                return
+        chunks, size, more = [], 0, True
+        while more:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_bytes:
+                await self._refuse(send, 413, f"request body is over the limit of {self.max_bytes} bytes")
+                return
+            chunks.append(chunk)
+            more = message.get("more_body", False)
+        replay: dict | None = {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+
+        async def replayed() -> dict:
+            nonlocal replay
+            if replay is not None:
+                out, replay = replay, None
+                return out
+            return await receive()
+
+        await self.app(scope, replayed, send)
+
+
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    status: {"model": schemas.ErrorOut, "description": text}
+    for status, text in ((404, "unknown token / layer / recording"),
+                         (413, "request body too large"),
+                         (422, "invalid request (a list of field errors) or unusable sample / out-of-range value "
+                               "(a message)"))}
+
+
+def create_app(studio: Studio, max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
+    app = FastAPI(title=TITLE, description="BEVerse (multi-camera BEV perception and prediction), live.",
+                  responses=ERROR_RESPONSES)
+    app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse(status_code=422, content={"detail": _validation_detail(exc)})
+
+    @app.exception_handler(UnusableSample)
+    async def _unusable(_: Request, exc: UnusableSample) -> JSONResponse:
+        return _error(422, str(exc))
+
+    @app.exception_handler(RecordingFailed)
+    async def _recording_failed(_: Request, exc: RecordingFailed) -> JSONResponse:
+        return _error(exc.status, str(exc))
 
     @app.exception_handler(UnknownToken)
     async def _unknown(_: Request, exc: UnknownToken) -> JSONResponse:
@@ -189,7 +320,13 @@ def create_app(studio: Studio) -> FastAPI:
             raise InvalidRequest(f"sample range {body.start}:{stop} is not inside the scene's 0:{n}")
         tokens = list(scene.sample_tokens[body.start:stop])
         request = studio.default_request(body.align, body.temporal)
-        path = await asyncio.to_thread(studio.record, tokens, scene.name, body.start, stop, request)
+        try:
+            path = await asyncio.to_thread(studio.record, tokens, scene.name, body.start, stop, request)
+        except OSError as exc:  # nothing is left under the final name (atomic write)
+            if exc.errno in DISK_FULL_ERRNOS:
+                raise RecordingFailed(507, f"the recording was not written: the disk of the recordings folder is "
+                                           f"full ({exc.strerror})") from None
+            raise RecordingFailed(500, f"the recording was not written: {exc.strerror or exc}") from None
         return schemas.RecordingOut(name=path.name, url=f"/api/recordings/{path.name}", frames=len(tokens),
                                     bytes=path.stat().st_size)
 

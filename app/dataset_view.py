@@ -7,7 +7,13 @@ from __future__ import annotations
 
 from typing import Any, Protocol, Sequence
 
+import torch
+
+from beverse.data.nuscenes import DataError
 from viewers.backend import SceneSummary
+
+CHECKED_INPUTS = ("imgs", "rots", "trans", "intrins", "post_rots", "post_trans")
+"""Model inputs of an item that must be finite (a NaN there poisons every output)."""
 
 
 class UnknownToken(KeyError):
@@ -15,6 +21,29 @@ class UnknownToken(KeyError):
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else "unknown token"
+
+
+class UnusableSample(ValueError):
+    """A sample the dataset cannot turn into model input (a missing / corrupt file, a broken calibration); the
+    message names the sample and the file or input at fault. Other samples are not affected."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "unusable sample"
+
+
+def check_item(token: str, item: dict[str, Any]) -> None:
+    """Raise :class:`UnusableSample` if a model input of ``item`` is not finite or an intrinsic matrix is singular."""
+    for key in CHECKED_INPUTS:
+        if key not in item:
+            continue
+        value = torch.as_tensor(item[key])
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise UnusableSample(f"sample {token!r} is unusable: its {key} contain NaN or Inf")
+    if "intrins" in item:
+        k = torch.as_tensor(item["intrins"]).double()
+        det = torch.linalg.det(k.reshape(-1, 3, 3))
+        if not bool((det.abs() > 1e-9).all()):
+            raise UnusableSample(f"sample {token!r} is unusable: a camera intrinsic matrix is singular")
 
 
 class SampleSource(Protocol):
@@ -70,6 +99,11 @@ class DatasetView:
         return out
 
     def load(self, token: str) -> dict[str, Any]:
-        """The dataset item of a sample (unbatched)."""
+        """The dataset item of a sample (unbatched); raises :class:`UnknownToken` or :class:`UnusableSample`."""
         self.locate(token)
-        return self.dataset.load_sample(token)
+        try:
+            item = self.dataset.load_sample(token)
+        except DataError as exc:
+            raise UnusableSample(f"sample {token!r} is unusable: {exc}") from exc
+        check_item(token, item)
+        return item

@@ -7,6 +7,8 @@ memory grows with the cell count).
 """
 from __future__ import annotations
 
+import math
+
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from beverse.config import BEVGrid
@@ -27,9 +29,10 @@ class Bound(BaseModel):
     """One axis: ``[min, max]`` metres with a cell size ``step`` metres."""
 
     model_config = ConfigDict(extra="forbid")
-    min: float = Field(description="lower edge, metres (ego frame)")
-    max: float = Field(description="upper edge, metres (ego frame)")
-    step: float = Field(description="cell size, metres")
+    # strict: a number, not a string or a bool; finite: NaN / Infinity are refused
+    min: float = Field(description="lower edge, metres (ego frame)", strict=True, allow_inf_nan=False)
+    max: float = Field(description="upper edge, metres (ego frame)", strict=True, allow_inf_nan=False)
+    step: float = Field(description="cell size, metres", strict=True, allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _ordered(self) -> "Bound":
@@ -74,6 +77,8 @@ def validate_grid(task: str, grid: BEVGrid, trained_bev: BEVGrid, known_tasks: t
         raise GridError(f"unknown task {task!r}; this model has {', '.join(known_tasks)}")
     for axis, b, t in (("x", grid.xbound, trained_bev.xbound), ("y", grid.ybound, trained_bev.ybound)):
         lo, hi, step = b
+        if not all(math.isfinite(v) for v in b):
+            raise GridError(f"{task}: {axis} bound ({lo}, {hi}, {step}) is not finite")
         if not hi > lo:
             raise GridError(f"{task}: {axis} range [{lo}, {hi}] is empty or inverted")
         if not step > 0:
@@ -81,7 +86,13 @@ def validate_grid(task: str, grid: BEVGrid, trained_bev: BEVGrid, known_tasks: t
         if lo < t[0] - EXTENT_TOLERANCE or hi > t[1] + EXTENT_TOLERANCE:
             raise GridError(f"{task}: {axis} range [{lo}, {hi}] m leaves the trained BEV [{t[0]}, {t[1]}] m "
                             f"(the view transformer has no features there)")
-        cells = int(round((hi - lo) / step))
+        cells_f = (hi - lo) / step  # inf for a denormal step: test before int()
+        if not cells_f <= MAX_CELLS:
+            mib = cells_f * MIN_CELLS_PER_AXIS * BYTES_PER_CELL_ESTIMATE / 2 ** 20
+            raise GridError(f"{task}: {axis} range [{lo}, {hi}] m at step {step} m is {cells_f:.3g} cells; that would "
+                            f"need more than {mib:.3g} MiB of decoder memory; the limit is {MAX_CELLS} cells in "
+                            f"total (use a coarser step)")
+        cells = int(round(cells_f))
         if cells < MIN_CELLS_PER_AXIS:
             raise GridError(f"{task}: {axis} has {cells} cells at step {step} m; at least {MIN_CELLS_PER_AXIS} needed")
     nx, ny, _ = grid.nx

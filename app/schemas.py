@@ -10,6 +10,12 @@ from app.grids import TaskGrid
 from viewers.frame import Boxes, DepthProbe, StudioFrame
 
 
+class ErrorOut(BaseModel):
+    """An error reply: a message, or (request validation) a list of field errors."""
+
+    detail: str | list[dict[str, Any]]
+
+
 class Health(BaseModel):
     status: str
     model: str
@@ -38,7 +44,8 @@ class PredictRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     align: bool = Field(True, description="ego-motion alignment of past BEV frames")
     temporal: bool = Field(True, description="temporal fusion (False: the present frame repeated)")
-    score_threshold: float = Field(0.3, ge=0.0, le=1.0, description="minimum box score returned")
+    score_threshold: float = Field(0.3, ge=0.0, le=1.0, allow_inf_nan=False,
+                                   description="minimum box score returned")
     grids: dict[str, TaskGrid] | None = None
 
 

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 import tempfile
+import warnings
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,12 +33,13 @@ class LoadReport:
     unexpected: list[str] = field(default_factory=list)
     mismatched: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)  # key, ckpt, model
     nonfinite: list[str] = field(default_factory=list)
+    wrong_dtype: list[tuple[str, str, str]] = field(default_factory=list)  # key, ckpt dtype, model dtype
     loaded: int = 0
     meta: dict[str, Any] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
-        return not (self.missing or self.unexpected or self.mismatched)
+        return not (self.missing or self.unexpected or self.mismatched or self.wrong_dtype)
 
     def summary(self, limit: int = 20) -> str:
         lines = [f"checkpoint {self.path}: {self.loaded} tensors loaded"]
@@ -47,6 +50,9 @@ class LoadReport:
         if self.mismatched:
             lines.append(f"{len(self.mismatched)} with a different shape (checkpoint vs model):")
             lines += [f"  {k}: {tuple(a)} vs {tuple(b)}" for k, a, b in self.mismatched[:limit]]
+        if self.wrong_dtype:
+            lines.append(f"{len(self.wrong_dtype)} with a dtype the model cannot take (checkpoint vs model):")
+            lines += [f"  {k}: {a} vs {b}" for k, a, b in self.wrong_dtype[:limit]]
         if self.nonfinite:
             lines.append(f"{len(self.nonfinite)} tensors contain NaN/Inf: " + ", ".join(self.nonfinite[:limit]))
         return "\n".join(lines)
@@ -58,12 +64,16 @@ def read_state_dict(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], d
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "Detected pickle protocol 4" for plain pickles
+            obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         raise CheckpointError(f"checkpoint {path} was refused by the safe loader (weights_only=True): "
-                              f"it holds objects other than tensors and plain containers ({exc})") from None
+                              f"{_unpickling_reason(str(exc))}") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
-        raise CheckpointError(f"checkpoint {path} is corrupt or truncated: {exc}") from None
+        raise CheckpointError(f"checkpoint {path} is corrupt or truncated: {_first_line(exc)}") from None
+    except Exception as exc:  # whatever else a damaged file makes the loader raise: still a clear message
+        raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {type(exc).__name__}: {exc}") from None
     if not isinstance(obj, dict):
         raise CheckpointError(f"checkpoint {path} holds a {type(obj).__name__}, not a state dict")
     meta = obj.get("meta", {}) if isinstance(obj.get("meta", {}), dict) else {}
@@ -80,6 +90,23 @@ def read_state_dict(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], d
     return out, meta
 
 
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[0] if lines else type(exc).__name__ + " (the file ends early)"
+
+
+def _unpickling_reason(message: str) -> str:
+    """The short reason of torch's weights-only refusal (its full text suggests ``weights_only=False``, which would
+    run whatever code the file holds: never repeat that advice)."""
+    found = re.search(r"Unsupported global: GLOBAL (\S+)", message)
+    if found:
+        return (f"it references {found.group(1)}, which a plain checkpoint never holds (a pickle that could run "
+                f"code); the file is not loaded")
+    found = re.search(r"WeightsUnpickler error:\s*(.+?)(?:\n|  |$)", message)
+    detail = found.group(1).strip().rstrip(".") if found else message.strip().splitlines()[0][:200]
+    return f"it is not a plain tensor checkpoint or it is corrupt ({detail})"
+
+
 def compare_state_dict(model: nn.Module, sd: dict[str, torch.Tensor], path: str = "<memory>") -> LoadReport:
     """Key-by-key comparison of a state dict against a model."""
     own = model.state_dict()
@@ -87,6 +114,8 @@ def compare_state_dict(model: nn.Module, sd: dict[str, torch.Tensor], path: str 
     rep.missing = [k for k in own if k not in sd]
     rep.unexpected = [k for k in sd if k not in own]
     rep.mismatched = [(k, tuple(sd[k].shape), tuple(own[k].shape)) for k in own if k in sd and sd[k].shape != own[k].shape]
+    rep.wrong_dtype = [(k, str(sd[k].dtype), str(own[k].dtype)) for k in own if k in sd and (
+        sd[k].is_complex() or sd[k].is_floating_point() != own[k].is_floating_point())]
     rep.nonfinite = [k for k, v in sd.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
     return rep
 
@@ -103,7 +132,7 @@ def load_checkpoint(model: nn.Module, path: str | os.PathLike, strict: bool = Tr
         raise CheckpointError("checkpoint does not match the model\n" + rep.summary())
     if rep.nonfinite and not allow_nonfinite:
         raise CheckpointError("checkpoint has non-finite weights\n" + rep.summary())
-    bad = {k for k, *_ in rep.mismatched}
+    bad = {k for k, *_ in rep.mismatched} | {k for k, *_ in rep.wrong_dtype}
     usable = {k: v for k, v in sd.items() if k in model.state_dict() and k not in bad}
     model.load_state_dict(usable, strict=False)
     rep.loaded = len(usable)

@@ -1,4 +1,11 @@
-"""Write a rerun ``.rrd`` recording of keyframes atomically (temp file in the target folder, then rename)."""
+"""Write a rerun ``.rrd`` recording of keyframes atomically (temp file in the target folder, then rename).
+
+The recording is logged into an in-memory sink and written to disk by Python (``os.write`` of the drained bytes,
+``fsync``, ``os.replace``). rerun's own file sink writes on a background thread: when the disk fills, its
+``flush()`` blocks forever (default timeout) or times out, and a following ``disconnect()`` hangs, so a full disk
+would wedge the recording request. Written here, a full disk is an ordinary ``OSError`` (``ENOSPC``) raised at
+once, the temp file is removed and no file ever appears under the final name.
+"""
 from __future__ import annotations
 
 import os
@@ -12,6 +19,15 @@ from viewers.frame import StudioFrame
 from viewers.rerun_log import blueprint, log_frame, log_static
 
 APPLICATION_ID = "beverse_studio"
+FLUSH_TIMEOUT_S = 120.0
+WRITE_BLOCK = 1 << 20
+
+
+def _write_all(fd: int, data: bytes | memoryview) -> None:
+    view = memoryview(data)
+    while view:
+        n = os.write(fd, view[:WRITE_BLOCK])
+        view = view[n:]
 
 
 def write_recording(frames: Iterable[StudioFrame], path: str | os.PathLike, score_threshold: float = 0.3,
@@ -19,24 +35,33 @@ def write_recording(frames: Iterable[StudioFrame], path: str | os.PathLike, scor
     """Log every frame into a new recording at ``path`` (with the studio blueprint). Returns the frame count.
 
     The file appears only when complete: it is written as ``<name>.<random>.tmp`` beside ``path`` and renamed.
+    Any error (a frame that fails, a full disk: ``OSError``) removes the temp file and propagates.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    os.close(fd)
-    os.chmod(tmp, 0o644)
     count = 0
     rec = rr.RecordingStream(APPLICATION_ID)
+    memory = rec.memory_recording()
     try:
-        rec.save(tmp, default_blueprint=blueprint())
+        rec.send_blueprint(blueprint(), make_active=False, make_default=True)
         log_static(rec)
         for frame in frames:
             log_frame(rec, frame, score_threshold)
             count += 1
             if on_frame is not None:
                 on_frame(frame)
-        rec.flush()
+        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        data = memory.drain_as_bytes()
+    finally:
         rec.disconnect()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        try:
+            os.fchmod(fd, 0o644)
+            _write_all(fd, data)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -459,6 +459,9 @@ def _camera_intrinsic(tables: NuScenesTables, cs: dict[str, Any]) -> np.ndarray:
     if k.shape != (3, 3):
         raise DataError(f"corrupt calibration in {tables.table_path('calibrated_sensor')}: record {cs['token']} "
                         f"camera_intrinsic has shape {k.shape}, expected 3x3")
+    if not np.isfinite(k).all() or not abs(np.linalg.det(k)) > 1e-9 or not (k[0, 0] > 0 and k[1, 1] > 0):
+        raise DataError(f"corrupt calibration in {tables.table_path('calibrated_sensor')}: record {cs['token']} "
+                        f"camera_intrinsic {k.tolist()} is not finite or singular (focal lengths must be > 0)")
     return k
 
 
@@ -466,8 +469,10 @@ def _pose(tables: NuScenesTables, rec: dict[str, Any], table: str) -> np.ndarray
     try:
         t = np.asarray(rec["translation"], dtype=np.float64).reshape(3)
         q = np.asarray(rec["rotation"], dtype=np.float64).reshape(4)
+        if not (np.isfinite(t).all() and np.isfinite(q).all()):
+            raise ValueError(f"translation {t.tolist()} / rotation {q.tolist()} is not finite")
         return pose_matrix(t, q)
-    except (ValueError, TypeError) as exc:
+    except (ValueError, TypeError, KeyError) as exc:
         raise DataError(f"corrupt {table} record {rec.get('token')} in {tables.table_path(table)}: {exc}") from exc
 
 
