@@ -78,8 +78,8 @@ class Studio:
 
     def record(self, tokens: list[str], scene_name: str, start: int, stop: int, request: FrameRequest) -> Path:
         """Write a ``.rrd`` of the given keyframes (predicted on the worker) atomically; returns its path."""
-        path = self.recordings.new_path(scene_name, start, stop)
-        with self._record_lock:
+        with self._record_lock:  # the name is picked under the lock: two requests never get the same file
+            path = self.recordings.new_path(scene_name, start, stop)
             frames = (self.worker.call(self.session.predict, t, request).frame for t in tokens)
             write_recording(frames, path)
         return path
