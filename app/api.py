@@ -40,6 +40,8 @@ MAX_BODY_BYTES = 1 << 20
 """Largest request body accepted (the biggest real body, a predict with every task grid, is under 1 KiB)."""
 MAX_ECHO_CHARS = 200
 """Validation errors echo at most this much of the offending input."""
+MAX_ERRORS = 20
+"""At most this many field errors are listed in one 422 reply."""
 DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
@@ -99,7 +101,10 @@ def _validation_detail(exc: RequestValidationError) -> list[dict[str, Any]]:
                     text = repr(inp)[:MAX_ECHO_CHARS]
             e["input"] = text
         errors.append(e)
-    return _json_safe(jsonable_encoder(errors, custom_encoder={BaseException: str}))
+    out = [_json_safe(e) for e in jsonable_encoder(errors[:MAX_ERRORS], custom_encoder={BaseException: str})]
+    if len(errors) > MAX_ERRORS:
+        out.append({"type": "too_many_errors", "loc": [], "msg": f"{len(errors) - MAX_ERRORS} more errors not shown"})
+    return out
 
 
 class BodySizeLimit:
@@ -158,7 +163,8 @@ class BodySizeLimit:
 
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     status: {"model": schemas.ErrorOut, "description": text}
-    for status, text in ((404, "unknown token / layer / recording"),
+    for status, text in ((400, "malformed request body (not JSON text)"),
+                         (404, "unknown token / layer / recording"),
                          (413, "request body too large"),
                          (422, "invalid request (a list of field errors) or unusable sample / out-of-range value "
                                "(a message)"))}
