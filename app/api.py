@@ -245,7 +245,9 @@ def create_app(studio: Studio, max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
 
     @app.get("/api/stats")
     async def stats() -> dict:
-        return await studio.run(studio.session.stats)
+        # read directly, not queued on the model worker: monitoring must answer while the model is busy (the
+        # counters and cache statistics are plain numbers the worker updates in place)
+        return studio.session.stats()
 
     @app.get("/api/scenes", response_model=list[schemas.SceneOut])
     async def scenes() -> list[schemas.SceneOut]:

@@ -1,4 +1,4 @@
-"""``beverse bench {pool,future,e2e,viewer}``: benchmarks (not tests; timings are reported, never asserted).
+"""``beverse bench {pool,future,e2e,viewer,load}``: benchmarks (not tests; timings are reported, never asserted).
 
 ``--json`` prints exactly one JSON object; ``--quick`` runs tiny sizes with one repetition (smoke tests).
 """
@@ -17,6 +17,7 @@ BENCHES = {
     "future": ("bench.future", "motion decoder training step: IterativeFlow vs FIERY future prediction"),
     "e2e": ("bench.e2e", "per-stage times, GFLOPs, streaming and single-task re-decode"),
     "viewer": ("bench.viewer", "build and push one frame to viser and rerun"),
+    "load": ("bench.load", "16 concurrent clients against one studio API server: req/s, p50/p99, errors, RSS"),
 }
 
 
