@@ -62,7 +62,7 @@ class TaskGrid(BaseModel):
 class GridsUpdate(BaseModel):
     """``PUT /api/grids`` body: the tasks to change (others keep their grid); ``reset`` restores trained grids."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # JSON types exactly: 0 is not false
     grids: dict[str, TaskGrid] = Field(default_factory=dict)
     reset: bool = False
 

@@ -41,7 +41,7 @@ class SampleOut(BaseModel):
 class PredictRequest(BaseModel):
     """Switches of one prediction; ``grids`` override the server's grid settings for this call only."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # JSON types exactly: 0 is not false
     align: bool = Field(True, description="ego-motion alignment of past BEV frames")
     temporal: bool = Field(True, description="temporal fusion (False: the present frame repeated)")
     score_threshold: float = Field(0.3, ge=0.0, le=1.0, allow_inf_nan=False,
@@ -117,7 +117,7 @@ class GridsOut(BaseModel):
 
 
 class RecordingRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # JSON types exactly: 0 is not false
     scene: str = Field(description="scene name or token")
     start: int = Field(0, ge=0, description="first keyframe index in the scene")
     stop: int | None = Field(None, ge=1, description="one past the last keyframe index (default: end of scene)")
