@@ -3,6 +3,7 @@ screenshot is kept at docs/studio_viser.png. Skipped when /usr/bin/chromium or p
 from __future__ import annotations
 
 import re
+import os
 import time
 from pathlib import Path
 
@@ -95,7 +96,7 @@ def tab_view(page, servers):
     return view
 
 
-def test_viser_page_shows_gui_and_scene(page, servers, tab_view):
+def test_viser_page_shows_gui_and_scene(page, servers, tab_view, tmp_path):
     view = tab_view
     for text in ("Sample", "Model", "Display", "Depth probe", "future timestep", "score threshold"):
         page.get_by_text(text, exact=True).first.wait_for(state="visible", timeout=60_000)
@@ -111,9 +112,11 @@ def test_viser_page_shows_gui_and_scene(page, servers, tab_view):
     quantised = {tuple(c) for c in (rgb.reshape(-1, 3)[::7] // 32)}
     assert len(quantised) > 12
     time.sleep(1.0)
-    SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(SCREENSHOT))
-    assert SCREENSHOT.stat().st_size > 50_000
+    # the committed picture is refreshed only on request (BEVERSE_UPDATE_DOCS=1), never as a side effect of tests
+    shot = SCREENSHOT if os.environ.get("BEVERSE_UPDATE_DOCS") == "1" else tmp_path / SCREENSHOT.name
+    shot.parent.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 50_000
     assert not page.outside_requests, f"the viser page tried to reach {page.outside_requests[:3]}"
 
 
