@@ -1,6 +1,7 @@
 """Live rerun stream: a local ``rerun --serve-web`` process (gRPC proxy + web viewer, bound to one host, loopback by
-default) and a recording stream connected to it. The Python ``serve_grpc`` / ``serve_web_viewer`` bind 0.0.0.0 with
-no host argument, so the CLI binary that ships in the rerun-sdk wheel is used instead.
+default) and a recording stream connected to it. The Python ``serve_grpc`` / ``serve_web_viewer`` bind every
+interface (the unspecified address) with no host argument, so the CLI binary that ships in the rerun-sdk wheel is
+used instead.
 """
 from __future__ import annotations
 
