@@ -134,3 +134,32 @@ def pixel_to_metric(rows: np.ndarray, cols: np.ndarray, grid: BEVGrid) -> np.nda
     x = grid.xbound[0] + (np.asarray(cols, np.float64) + 0.5) * grid.xbound[2]
     y = grid.ybound[0] + (np.asarray(rows, np.float64) + 0.5) * grid.ybound[2]
     return np.stack([x, y], -1)
+
+
+def ray_ground_point(origin: np.ndarray, direction: np.ndarray, ground_z: float = 0.0) -> np.ndarray | None:
+    """Where a viewer ray ``origin + t * direction`` (ego frame) meets the plane ``z = ground_z``; None when the ray
+    points away from it."""
+    o, d = np.asarray(origin, np.float64), np.asarray(direction, np.float64)
+    if abs(d[2]) < 1e-9:
+        return None
+    t = (ground_z - o[2]) / d[2]
+    return None if t <= 0 else o + t * d
+
+
+def pick_camera_pixel(point_ego: np.ndarray, cameras: list[tuple[str, np.ndarray, np.ndarray, tuple[int, int]]]
+                      ) -> tuple[str, float, float] | None:
+    """The camera that sees an ego point most centrally, and the pixel it lands on.
+
+    cameras: ``(name, cam_to_ego [4, 4], intrinsic [3, 3], (H, W))`` per camera. Returns ``(name, u, v)`` or None
+    when no camera sees the point in front of it.
+    """
+    best: tuple[float, str, float, float] | None = None
+    for name, c2e, k, (h, w) in cameras:
+        uv, z = project_to_image(np.asarray(point_ego, np.float64)[None], c2e, k)
+        u, v = float(uv[0, 0]), float(uv[0, 1])
+        if z[0] <= 0.1 or not (0 <= u <= w - 1 and 0 <= v <= h - 1):
+            continue
+        off_centre = abs(u - (w - 1) / 2) / w
+        if best is None or off_centre < best[0]:
+            best = (off_centre, name, u, v)
+    return None if best is None else best[1:]

@@ -22,6 +22,7 @@ from beverse.config import CAMERA_NAMES, BEVGrid
 from viewers.backend import FrameRequest, SceneSummary, StudioBackend
 from viewers.camera_panels import camera_panel
 from viewers.frame import DepthProbe, StudioFrame
+from viewers.geometry3d import pick_camera_pixel, ray_ground_point
 from viewers.viser_export import scene_html
 from viewers.viser_scene import MapMode, Overlay, SceneDrawer, ViewState
 
@@ -173,6 +174,27 @@ class ClientView:
             h.on_update(lambda _: self._mark(probe=True))
         c.play.on_update(lambda _: self._mark())
         c.share.on_click(lambda _: self._share())
+        self.client.scene.on_pointer_event("click")(self._on_click)
+
+    def _on_click(self, event: Any) -> None:
+        """Depth probe by clicking the scene: the clicked ground point, seen by the most central camera."""
+        frame = self.frame
+        if frame is None or event.ray_origin is None or event.ray_direction is None:
+            return
+        point = ray_ground_point(np.asarray(event.ray_origin), np.asarray(event.ray_direction))
+        if point is None:
+            return
+        picked = pick_camera_pixel(point, [(cam.name, cam.cam_to_ego, cam.intrinsic, cam.image.shape[:2])
+                                           for cam in frame.cameras])
+        if picked is None:
+            self._notify("depth probe", "no camera sees that point")
+            return
+        name, u, v = picked
+        with self.client.atomic():
+            self.c.probe_camera.value = name
+            self.c.probe_u.value = int(round(u))
+            self.c.probe_v.value = int(round(v))
+        self._mark(probe=True)
 
     def _mark(self, predict: bool = False, probe: bool = False) -> None:
         with self._lock:
