@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from beverse.config import BEVGrid
+from beverse.data.nuscenes import matrix_to_quaternion
 
 BOX_EDGES: np.ndarray = np.array([
     [0, 1], [1, 2], [2, 3], [3, 0],  # bottom
@@ -62,23 +63,8 @@ def yaw_quaternion_xyzw(yaw: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_wxyz(rot: np.ndarray) -> np.ndarray:
-    """A ``[3, 3]`` rotation -> unit quaternion (w, x, y, z)."""
-    m = np.asarray(rot, dtype=np.float64)
-    tr = np.trace(m)
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.asarray(q)
-    return (q / np.linalg.norm(q)).astype(np.float32)
+    """A ``[3, 3]`` rotation -> unit quaternion (w, x, y, z), float32 (the data layer's conversion)."""
+    return matrix_to_quaternion(rot).astype(np.float32)
 
 
 def project_to_image(points_ego: np.ndarray, cam_to_ego: np.ndarray, intrinsic: np.ndarray
