@@ -5,16 +5,12 @@ directly, so the state-dict keys are ``img_backbone.*`` / ``img_neck.*`` as in t
 """
 from __future__ import annotations
 
-import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from beverse.config import ResNetConfig, SwinConfig
 from beverse.model.resnet import ResNet
 from beverse.model.swin import SwinTransformer
-
-NECK_UPSAMPLE = 2
-"""The stride-32 map is upsampled x2 to stride 16."""
+from beverse.model.task_encoder import Up
 
 
 def build_backbone(cfg: SwinConfig | ResNetConfig) -> SwinTransformer | ResNet:
@@ -24,30 +20,6 @@ def build_backbone(cfg: SwinConfig | ResNetConfig) -> SwinTransformer | ResNet:
     if isinstance(cfg, ResNetConfig):
         return ResNet(cfg)
     raise TypeError(f"unsupported backbone config {type(cfg).__name__}")
-
-
-class UpConcatConv(nn.Module):
-    """Upsample the low-res map x2 (bilinear, align_corners=True), concat ``[high_res, upsampled]``, 2 x conv-BN-ReLU.
-
-    ``conv`` = [Conv3x3(in -> out, no bias), BN, ReLU, Conv3x3(out -> out, no bias), BN, ReLU] (names conv.0/1/3/4).
-    """
-
-    def __init__(self, in_channels: int, out_channels: int, scale_factor: int = NECK_UPSAMPLE):
-        super().__init__()
-        self.scale_factor = scale_factor
-        self.conv = nn.Sequential(
-            nn.Conv2d(in_channels, out_channels, 3, padding=1, bias=False),
-            nn.BatchNorm2d(out_channels),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(out_channels, out_channels, 3, padding=1, bias=False),
-            nn.BatchNorm2d(out_channels),
-            nn.ReLU(inplace=True),
-        )
-
-    def forward(self, low_res: Tensor, high_res: Tensor) -> Tensor:
-        """``low_res [B, C1, h, w]``, ``high_res [B, C0, 2h, 2w]`` -> ``[B, out, 2h, 2w]`` (C0 + C1 = in)."""
-        up = F.interpolate(low_res, scale_factor=self.scale_factor, mode="bilinear", align_corners=True)
-        return self.conv(torch.cat([high_res, up], dim=1))
 
 
 class FPN_LSS(nn.Module):  # noqa: N801 (paper / checkpoint name)
@@ -60,7 +32,7 @@ class FPN_LSS(nn.Module):  # noqa: N801 (paper / checkpoint name)
         super().__init__()
         self.in_channels = in_channels
         self.out_channels = out_channels
-        self.up = UpConcatConv(in_channels, out_channels)
+        self.up = Up(in_channels, out_channels)  # x2 for input sizes divisible by 32, size-matched otherwise
 
     def forward(self, feats: list[Tensor] | tuple[Tensor, ...]) -> Tensor:
         """``feats = [stride-16 map, stride-32 map]`` -> ``[B, out, H/16, W/16]``."""
