@@ -87,17 +87,27 @@ def cell_indices(points: torch.Tensor, grid: BEVGrid) -> tuple[torch.Tensor, tor
     return idx, kept
 
 
-def lss_cumsum_pool(depth: torch.Tensor, context: torch.Tensor, cams: CameraGeometry, frustum: torch.Tensor,
-                    grid: BEVGrid) -> torch.Tensor:
-    """The LSS ``voxel_pooling`` with the cumsum trick, geometry included: -> ``[F, C * nz, ny, nx]``."""
+def _lift_and_rank(depth: torch.Tensor, context: torch.Tensor, cams: CameraGeometry, frustum: torch.Tensor,
+                   grid: BEVGrid) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What both reference formulations do first, every call: lift the volume ``[P, C]``, geometry, truncating cell
+    indices and the linear rank ``((frame * nz + iz) * ny + iy) * nx + ix`` of every point ``[P]``, kept mask ``[P]``."""
     f, c = depth.shape[0], context.shape[2]
     nx, ny, nz = grid.nx
     vol = lift_volume(depth, context).reshape(-1, c)
     points = frustum_to_ego(frustum, cams).reshape(-1, 3)
     idx, kept = cell_indices(points, grid)
     frame = torch.arange(f).view(f, 1).expand(f, points.shape[0] // f).reshape(-1)
-    vol, idx, frame = vol[kept], idx[kept], frame[kept]
     ranks = ((frame * nz + idx[:, 2]) * ny + idx[:, 1]) * nx + idx[:, 0]
+    return vol, ranks, kept
+
+
+def lss_cumsum_pool(depth: torch.Tensor, context: torch.Tensor, cams: CameraGeometry, frustum: torch.Tensor,
+                    grid: BEVGrid) -> torch.Tensor:
+    """The LSS ``voxel_pooling`` with the cumsum trick, geometry included: -> ``[F, C * nz, ny, nx]``."""
+    f, c = depth.shape[0], context.shape[2]
+    nx, ny, nz = grid.nx
+    vol, ranks, kept = _lift_and_rank(depth, context, cams, frustum, grid)
+    vol, ranks = vol[kept], ranks[kept]
     order = ranks.argsort()
     sums, run_ranks = QuickCumsum.apply(vol[order], ranks[order])
     out = sums.new_zeros(f * nz * ny * nx, c)
@@ -133,11 +143,7 @@ def naive_scatter_pool(depth: torch.Tensor, context: torch.Tensor, cams: CameraG
     """Lift + geometry + boolean filter + ``index_add_``: -> ``[F, C * nz, ny, nx]``."""
     f, c = depth.shape[0], context.shape[2]
     nx, ny, nz = grid.nx
-    vol = lift_volume(depth, context).reshape(-1, c)
-    points = frustum_to_ego(frustum, cams).reshape(-1, 3)
-    idx, kept = cell_indices(points, grid)
-    frame = torch.arange(f).view(f, 1).expand(f, points.shape[0] // f).reshape(-1)
-    ranks = ((frame * nz + idx[:, 2]) * ny + idx[:, 1]) * nx + idx[:, 0]
+    vol, ranks, kept = _lift_and_rank(depth, context, cams, frustum, grid)
     out = vol.new_zeros(f * nz * ny * nx, c).index_add(0, ranks[kept], vol[kept])
     return out.view(f, nz, ny, nx, c).permute(0, 4, 1, 2, 3).reshape(f, c * nz, ny, nx)
 
