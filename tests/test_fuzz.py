@@ -79,7 +79,9 @@ def _with_real_values(strategy: st.SearchStrategy, op_path: str, recording: str)
         case, values, scene_name = args
         if case.path_parameters is not None:
             case.path_parameters.update({k: v for k, v in values.items() if k in case.path_parameters})
-        if scene_name is not None and isinstance(case.body, dict) and "scene" in case.body:
+        # only a string scene is swapped: a negative case whose mutation made ``scene`` a non-string must stay
+        # invalid (any string is a valid scene, so such a mutation is the only one on this field)
+        if scene_name is not None and isinstance(case.body, dict) and isinstance(case.body.get("scene"), str):
             case.body["scene"] = scene_name
         return case
 
