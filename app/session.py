@@ -24,7 +24,8 @@ from beverse.model.view_transformer import CameraGeometry
 from app.dataset_view import DatasetView
 from app.stage_cache import ByteLRU, nbytes
 from viewers.backend import FrameRequest
-from viewers.depth import depth_to_network_input, probe, read_depth_png
+from beverse.data.depth import depth_to_network_input, read_depth_png
+from viewers.depth import probe
 from viewers.frame import DepthProbe, StudioFrame
 from viewers.frame_builder import FrameOptions, SampleContext, build_frame, depth_paths, present_geometry
 

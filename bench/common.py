@@ -146,6 +146,15 @@ def save_result(res: dict[str, Any], args: Any) -> None:
             json.dump(res, f, indent=1, default=_jsonable)
 
 
+def emit(res: dict[str, Any], args: Any, render: Callable[[dict[str, Any]], str]) -> None:
+    """The end of every bench: save to ``--save``, then one JSON object (``--json``) or the rendered table."""
+    save_result(res, args)
+    if getattr(args, "json", False):
+        print_json(res)
+    else:
+        print(render(res))
+
+
 def _jsonable(x: Any) -> Any:
     if isinstance(x, torch.Tensor):
         return x.tolist()

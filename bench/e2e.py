@@ -25,7 +25,7 @@ from typing import Any
 
 import torch
 
-from bench.common import save_result, machine, peak_rss_mib, print_json, table
+from bench.common import emit, machine, peak_rss_mib, table
 from beverse.config import PRESETS, BEVGrid, get_config
 from beverse.info import count_flops
 from beverse.model.beverse import BEVerse, StageOutputs, camera_geometry
@@ -351,9 +351,5 @@ def main(args: argparse.Namespace) -> int:
     res = {"bench": "e2e", "quick": bool(args.quick), "machine": machine(), "results": results,
            "config": head["config"], "frame_s": head["frame_s"], "streaming_speedup": head["streaming_speedup"],
            "redecode_fraction": head["redecode_fraction"], "goals": head["goals"]}
-    save_result(res, args)
-    if args.json:
-        print_json(res)
-    else:
-        print(render_all(res))
+    emit(res, args, render_all)
     return 0

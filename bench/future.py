@@ -31,7 +31,7 @@ from typing import Any
 
 import torch
 
-from bench.common import save_result, machine, peak_rss_mib, print_json, reset_peak_rss, rss_mib, table
+from bench.common import emit, machine, peak_rss_mib, reset_peak_rss, rss_mib, table
 
 VARIANTS = {
     "iterative_flow": ("iterative_flow", 1),
@@ -190,11 +190,7 @@ def main(args: argparse.Namespace) -> int:
            "memory_ratio_iterflow_vs_fiery": ratios[head_shape]["memory_ratio_iterflow_vs_fiery"] if head_shape else None,
            "time_ratio_iterflow_vs_fiery": ratios[head_shape]["time_ratio_iterflow_vs_fiery"] if head_shape else None,
            "paper_memory_ratio": 12.0 / 22.0}
-    save_result(res, args)
-    if args.json:
-        print_json(res)
-        return 0
-    print(render(res))
+    emit(res, args, render)
     return 0
 
 

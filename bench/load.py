@@ -318,7 +318,7 @@ def render(res: dict[str, Any]) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from bench.common import machine, print_json, save_result
+    from bench.common import emit, machine
 
     duration = 5.0 if getattr(args, "quick", False) else args.duration
     proc, url, pid = None, args.url, args.server_pid
@@ -337,11 +337,7 @@ def main(args: argparse.Namespace) -> int:
     res.update({"dataroot": str(args.dataroot) if args.url is None else None, "config": args.config,
                 "cache_mb": args.cache_mb if args.url is None else None, "server_exit_code": code,
                 "machine": machine()})
-    save_result(res, args)
-    if getattr(args, "json", False):
-        print_json(res)
-    else:
-        print(render(res))
+    emit(res, args, render)
     return 0 if res["errors"] == 0 and res["server_errors_5xx"] == 0 else 1
 
 

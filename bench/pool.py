@@ -24,7 +24,7 @@ from typing import Any, Callable
 
 import torch
 
-from bench.common import save_result, interleaved, machine, print_json, table
+from bench.common import emit, interleaved, machine, table
 from beverse.config import DET_GRID, BEVGrid, ViewTransformerConfig
 from beverse.model.view_transformer import CameraGeometry, TransformerLSS, frustum_to_ego
 from beverse.testing import nuscenes_like_rig
@@ -295,9 +295,5 @@ def main(args: argparse.Namespace) -> int:
                                        if m in s[p]) for m in head["forward"]},
            "goal_speedup": 30.0}
     res["goal_met"] = res["speedup_vs_cumsum"] >= res["goal_speedup"]
-    save_result(res, args)
-    if args.json:
-        print_json(res)
-    else:
-        print(render(res))
+    emit(res, args, render)
     return 0

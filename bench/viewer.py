@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bench.common import save_result, Timing, machine, print_json, table
+from bench.common import Timing, emit, machine, print_json, table
 
 VIEWER_MODULES: dict[str, bool] = {}
 try:
@@ -273,11 +273,7 @@ def main(args: argparse.Namespace) -> int:
            "build_frame_ms": d["build_frame_ms"]["median"],
            "viser_push_ms": d.get("viser", {}).get("received_by_client_ms", {}).get("median"),
            "rerun_log_ms": d.get("rerun", {}).get("memory_sink_ms", {}).get("median")}
-    save_result(res, args)
-    if args.json:
-        print_json(res)
-        return 0
-    print(render(res))
+    emit(res, args, render)
     return 0
 
 

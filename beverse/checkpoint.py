@@ -142,9 +142,26 @@ def load_checkpoint(model: nn.Module, path: str | os.PathLike, strict: bool = Tr
 def save_checkpoint(model: nn.Module, path: str | os.PathLike, meta: dict[str, Any] | None = None,
                     extra: dict[str, Any] | None = None) -> None:
     """Write an mmcv-style checkpoint atomically (temp file in the same folder, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     obj = {"meta": meta or {}, "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}, **(extra or {})}
+    _atomic_save(obj, Path(path))
+
+
+def export_weights(src: str | os.PathLike, dst: str | os.PathLike, meta: dict[str, Any] | None = None,
+                   half: bool = True, keep_fp32: tuple[str, ...] = ("frustum",)) -> int:
+    """Write the model weights of checkpoint ``src`` (a training checkpoint: optimizer state etc. dropped) to
+    ``dst``, floating tensors stored as float16 when ``half`` (except keys containing ``keep_fp32``; loading casts
+    them back to the model's float32). ``meta`` is merged over the source's. Returns the bytes written."""
+    sd, src_meta = read_state_dict(src)
+    if half:
+        sd = {k: (v.half() if v.is_floating_point() and not any(s in k for s in keep_fp32) else v)
+              for k, v in sd.items()}
+        meta = {"stored_dtype": "float16 (cast to float32 on load)", **(meta or {})}
+    _atomic_save({"meta": {**src_meta, **(meta or {})}, "state_dict": sd}, Path(dst))
+    return Path(dst).stat().st_size
+
+
+def _atomic_save(obj: dict[str, Any], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     os.close(fd)
     try:

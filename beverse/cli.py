@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("beverse.data.generate_cli", "write a synthetic nuScenes-schema dataroot"),
     "train": ("beverse.train", "train a preset"),
     "eval": ("beverse.evaluate", "evaluate a checkpoint (det / map / motion metrics)"),
+    "export": ("beverse.export", "write a training checkpoint's weights as a small (fp16) file"),
     "serve": ("app.cli", "run BEVerse Studio (FastAPI + viser + rerun)"),
     "record": ("viewers.record_cli", "write a rerun .rrd recording of a scene"),
     "bench": ("bench.cli", "run a benchmark"),

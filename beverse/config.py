@@ -253,20 +253,23 @@ def _nano() -> BEVerseConfig:
     """CPU demo preset: every stage of the paper, task grid extents kept, sizes cut for 2 cores.
 
     ResNet-18 layout at 3/4 width (base 48 channels; the committed demo checkpoint stays under 25 MB in fp16) at
-    128x352, neck 128, 59 depth bins, 32-ch BEV at 0.8 m, temporal 3 frames, one shared task
-    encoder before the per-task grid samplers, map grid at 0.3 m, motion grid at 1.0 m with 4 future frames.
+    128x352, neck 128, 59 depth bins, 32-ch BEV over the paper's +-51.2 m at 1.6 m (64x64), temporal 3 frames, one
+    shared task encoder before the per-task grid samplers, detection grid 1.6 m, map grid 0.3 m, motion grid
+    2.0 m with 4 future frames. The coarse BEV keeps the temporal model and the decoders cheap next to the image
+    encoder (streaming, and a training step about 1.6x faster than at 0.8 m).
     """
+    bev = DET_GRID.with_resolution(1.6)
     return BEVerseConfig(
         name="nano",
         image_encoder=ImageEncoderConfig(backbone=ResNetConfig(depth=18, base_channels=48), neck_channels=128,
                                          image_size=(128, 352)),
-        view_transformer=ViewTransformerConfig(context_channels=32),
+        view_transformer=ViewTransformerConfig(context_channels=32, grid=bev),
         head=HeadConfig(
             in_channels=32,
             task_encoder=TaskEncoderConfig(stage_channels=(32, 64, 128), blocks=(1, 1, 1), out_channels=32),
-            det=DetHeadConfig(share_conv_channels=32, head_conv=16),
+            det=DetHeadConfig(grid=bev, share_conv_channels=32, head_conv=16),
             map=MapHeadConfig(grid=MAP_GRID.with_resolution(0.3)),
-            motion=MotionHeadConfig(grid=MOTION_GRID.with_resolution(1.0), latent_dim=8),
+            motion=MotionHeadConfig(grid=MOTION_GRID.with_resolution(2.0), latent_dim=8),
             shared_feature=True,
         ),
         train_resize_lim=(0.45, 0.62),

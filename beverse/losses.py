@@ -420,3 +420,24 @@ def total_loss(task_losses: Mapping[str, Mapping[str, torch.Tensor]], head: Head
     if not terms:
         raise ValueError("no loss entries")
     return torch.stack([t.reshape(()) for t in terms]).sum()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Auxiliary depth supervision (not in BEVerse: BEVDepth-style, optional, used for the CPU demo checkpoint)
+# ---------------------------------------------------------------------------------------------------------------
+def depth_loss(depth: torch.Tensor, gt_depth: torch.Tensor, dbound: tuple[float, float, float]) -> torch.Tensor:
+    """Cross-entropy of the view transformer's depth distribution at cells with a ground-truth depth.
+
+    depth: ``[B, N, D, fH, fW]`` probabilities (softmax over D); gt_depth: ``[B, N, fH, fW]`` metres, 0 = none.
+    The target bin is the frustum depth ``d0 + k step`` nearest to the ground truth; cells without depth or outside
+    the bins do not count. Returns the mean over counted cells (0 when there are none).
+    """
+    from beverse.data.depth import depth_bin_targets
+
+    if depth.shape[:2] + depth.shape[3:] != gt_depth.shape:
+        raise ValueError(f"depth {tuple(depth.shape)} and gt_depth {tuple(gt_depth.shape)} do not match")
+    bins, valid = depth_bin_targets(gt_depth, dbound)
+    if not bool(valid.any()):
+        return depth.sum() * 0.0
+    p = depth.gather(2, bins.unsqueeze(2)).squeeze(2)  # [B, N, fH, fW]
+    return -torch.log(p[valid].clamp_min(1e-6)).mean()

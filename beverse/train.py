@@ -38,8 +38,8 @@ from tqdm import tqdm
 
 from beverse.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from beverse.config import CLASS_NAMES, BEVerseConfig, ResNetConfig, SwinConfig, get_config
-from beverse.losses import (TASK_DET, TASK_MAP, TASK_MOTION, det_loss, det_targets, map_loss, motion_loss,
-                            scale_task_losses)
+from beverse.losses import (TASK_DET, TASK_MAP, TASK_MOTION, depth_loss, det_loss, det_targets, map_loss,
+                            motion_loss, scale_task_losses)
 from beverse.model.beverse import BEVerse
 from beverse.schedule import OneCycleScheduler
 
@@ -63,7 +63,7 @@ LOG_FILE = "log.jsonl"
 CONFIG_FILE = "config.json"
 
 # Batch keys read here (produced by beverse.data.dataset.collate).
-GT_BOXES, GT_LABELS, SEMANTIC_INDICES = "gt_boxes", "gt_labels", "semantic_indices"
+GT_BOXES, GT_LABELS, SEMANTIC_INDICES, GT_DEPTH = "gt_boxes", "gt_labels", "semantic_indices", "gt_depth"
 FUTURE_EGOMOTIONS, IMG_IS_VALID, AUG_TRANSFORM = "future_egomotions", "img_is_valid", "aug_transform"
 MOTION_SEGMENTATION, MOTION_INSTANCE = "motion_segmentation", "motion_instance"
 INSTANCE_CENTERNESS, INSTANCE_OFFSET, INSTANCE_FLOW = "instance_centerness", "instance_offset", "instance_flow"
@@ -120,6 +120,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="keep the official effective init (quirk 20: the -2.19 heatmap / centerness priors are "
                              "never applied upstream); by default they are applied when training from scratch")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    parser.add_argument("--depth-weight", type=float, default=0.0,
+                        help="auxiliary depth loss weight (not in the paper; BEVDepth-style cross-entropy of the "
+                             "present frame's depth distributions against the dataroot's depth/ images; 0 = off)")
+    parser.add_argument("--no-past-grad", action="store_true",
+                        help="encode the past frames' images without autograd (saves ~2/3 of the image "
+                             "encoder's backward; the present frame trains it)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -355,18 +361,22 @@ def task_losses(cfg: BEVerseConfig, outputs: Mapping[str, Any], batch: Mapping[s
     return out
 
 
-def forward_losses(model: nn.Module, cfg: BEVerseConfig, batch: Mapping[str, Any], device: torch.device
-                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def forward_losses(model: nn.Module, cfg: BEVerseConfig, batch: Mapping[str, Any], device: torch.device,
+                   depth_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """One training forward: align motion labels (on the batch's device before the move), run the model with the
-    future labels, compute the task-weighted losses. Returns (total loss, every scaled entry)."""
+    future labels, compute the task-weighted losses (plus ``depth_weight`` x the auxiliary depth loss on the present
+    frame when the batch has ``gt_depth``). Returns (total loss, every scaled entry)."""
     aligned = aligned_motion_labels(batch, cfg, augmented=True)
     batch = to_device(batch, device)
     aligned = to_device(aligned, device)
     motion_kwargs = None
     if cfg.head.motion is not None and cfg.n_future > 0 and aligned:
         motion_kwargs = {"future_distribution_inputs": future_distribution_inputs(aligned, cfg.n_future)}
-    outputs = model(batch, motion_kwargs=motion_kwargs).outputs
-    scaled = scale_task_losses(task_losses(cfg, outputs, batch, aligned), cfg.head)
+    staged = model(batch, motion_kwargs=motion_kwargs)
+    scaled = scale_task_losses(task_losses(cfg, staged.outputs, batch, aligned), cfg.head)
+    if depth_weight > 0 and GT_DEPTH in batch:
+        scaled["depth.loss_depth"] = depth_weight * depth_loss(staged.depth[:, -1], batch[GT_DEPTH],
+                                                               cfg.view_transformer.dbound)
     terms = [v.reshape(()) for k, v in scaled.items() if "loss" in k]
     return torch.stack(terms).sum(), scaled
 
@@ -437,14 +447,16 @@ def build_train_dataset(cfg: BEVerseConfig, args: argparse.Namespace, rank: int 
 
     version = resolve_version(args.dataroot, args.version)
     seed = args.seed * 1000 + rank
+    depth = getattr(args, "depth_weight", 0.0) > 0
     try:
         split = None if args.split == ALL_SCENES else args.split
-        return BEVerseDataset(args.dataroot, version, cfg, split, train=True, seed=seed)
+        return BEVerseDataset(args.dataroot, version, cfg, split, train=True, seed=seed, depth_targets=depth)
     except DataError:
         # nuScenes-mini has no "train" split: its training scenes are "mini_train"
         if not (args.split == DEFAULT_SPLIT and version.endswith(MINI_SUFFIX)):
             raise
-        return BEVerseDataset(args.dataroot, version, cfg, MINI_TRAIN_SPLIT, train=True, seed=seed)
+        return BEVerseDataset(args.dataroot, version, cfg, MINI_TRAIN_SPLIT, train=True, seed=seed,
+                              depth_targets=depth)
 
 
 class Trainer:
@@ -480,6 +492,7 @@ class Trainer:
         module.to(self.info.device)
         if self.info.distributed and self.info.device.type == "cuda":
             module = nn.SyncBatchNorm.convert_sync_batchnorm(module)
+        module.past_frames_grad = not getattr(args, "no_past_grad", False)
         self.module: BEVerse = module
         self.model: nn.Module = module
         if self.info.distributed:
@@ -544,7 +557,8 @@ class Trainer:
         """Forward, backward, clip, optimizer step at ``self.iteration``; returns the logged values."""
         self.model.train()
         self.scheduler.step(self.iteration)
-        total, scaled = forward_losses(self.model, self.cfg, batch, self.info.device)
+        total, scaled = forward_losses(self.model, self.cfg, batch, self.info.device,
+                                       getattr(self.args, "depth_weight", 0.0))
         if not torch.isfinite(total):
             details = ", ".join(f"{k}={float(v):.4g}" for k, v in scaled.items())
             raise FloatingPointError(f"non-finite loss at iteration {self.iteration}: {details}")

@@ -178,8 +178,8 @@ def test_bev_layer_pngs(client, layer):
     r = client.get(f"/api/samples/sample-0-2/bev/{layer}.png")
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
-    expected = {"det_heatmap": (128, 128), "bev_feature_norm": (128, 128)}.get(
-        layer, (200, 100) if layer.startswith("map") else (100, 100))
+    expected = {"det_heatmap": (64, 64), "bev_feature_norm": (64, 64)}.get(  # nano: 1.6 m BEV, 2.0 m motion
+        layer, (200, 100) if layer.startswith("map") else (50, 50))
     assert img.shape[:2] == expected  # forward up: rows along x, cols along y
     if layer in ("map_gt", "bev_feature_norm", "motion_instances", "det_heatmap"):
         assert img.std() > 0

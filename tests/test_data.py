@@ -643,7 +643,7 @@ def test_single_frame_config_and_collate(dataroot):
 def test_nano_grids(dataroot):
     ds = BEVerseDataset(dataroot, VERSION, small_config("nano"), split="synth_a")
     it = ds[PRESENT]
-    assert it["semantic_indices"].shape == (100, 200) and it["motion_segmentation"].shape == (5, 100, 100)
+    assert it["semantic_indices"].shape == (100, 200) and it["motion_segmentation"].shape == (5, 50, 50)
     assert it["imgs"].shape == (3, 6, 3, 32, 64)
 
 

@@ -182,8 +182,12 @@ def test_generated_dataroot_train_then_eval_through_the_cli(tmp_path):
     assert cli_main(["generate", "--out", str(root), "--scenes", "1", "--samples-per-scene", "8",
                      "--image-size", "352x198", "--lidar-beams", "8", "--lidar-azimuths", "90"]) == 0
     # no --split: a v1.0-mini dataroot without a "train" split trains on mini_train
-    assert cli_main(["train", "--config", "nano", "--dataroot", str(root),
-                     "--out", str(train_out), "--max-iters", "2", "--batch-size", "1", "--threads", "1"]) == 0
+    assert cli_main(["train", "--config", "nano", "--dataroot", str(root), "--out", str(train_out), "--max-iters",
+                     "2", "--batch-size", "1", "--threads", "1", "--log-every", "1", "--depth-weight", "1.0",
+                     "--no-past-grad"]) == 0
+    logged = [json.loads(line) for line in (train_out / "log.jsonl").read_text().splitlines()]
+    # the auxiliary depth loss is logged and near the uniform-distribution value log(59) = 4.08 at the start
+    assert len(logged) == 2 and all(1.0 < rec["depth.loss_depth"] < 8.0 for rec in logged)
     assert cli_main(["eval", "--config", "nano", "--checkpoint", str(train_out / "latest.pth"), "--dataroot",
                      str(root), "--out", str(eval_out), "--threads", "1"]) == 0
     metrics = json.loads((eval_out / "metrics.json").read_text())

@@ -172,7 +172,7 @@ def test_motion_head_shapes_nano_eval_and_train() -> None:
     cfg = get_config("nano").head
     mcfg = cfg.motion
     h, w = mcfg.grid.shape
-    assert (h, w, mcfg.latent_dim) == (100, 100, 8)
+    assert (h, w, mcfg.latent_dim) == (50, 50, 8)
     head = MotionHead(cfg.task_encoder.out_channels, mcfg)
     x = torch.randn(1, 32, h, w)
     t = 1 + mcfg.n_future
@@ -188,7 +188,7 @@ def test_motion_head_shapes_nano_eval_and_train() -> None:
         out = head(x, future_distribution_inputs=labels)
     assert set(out) == set(MOTION_KEYS) | set(DIST_KEYS)
     for key in DIST_KEYS:
-        assert out[key].shape == (1, 8, 25, 25)
+        assert out[key].shape == (1, 8, 13, 13)  # two stride-2 convs: 50 -> 25 -> 13
     assert out["present_log_sigma"].abs().max() <= 5 and out["future_log_sigma"].abs().max() <= 5
 
 

@@ -94,13 +94,15 @@ def test_evaluation_ranges_from_grid():
     r = evaluation_ranges(MOTION_GRID)  # 200 px at 0.5 m
     assert list(r) == ["30x30", "100x100"]
     assert r["30x30"] == (slice(70, 130), slice(70, 130)) and r["100x100"] == (slice(0, 200), slice(0, 200))
-    nano = evaluation_ranges(get_config("nano").head.motion.grid)  # 100 px at 1 m
-    assert nano["30x30"] == (slice(35, 65), slice(35, 65))
+    one_m = evaluation_ranges(MOTION_GRID.with_resolution(1.0))  # 100 px at 1 m
+    assert one_m["30x30"] == (slice(35, 65), slice(35, 65))
+    nano = evaluation_ranges(get_config("nano").head.motion.grid)  # 50 px at 2 m: 15 central cells from (50-15)//2
+    assert nano["30x30"] == (slice(17, 32), slice(17, 32)) and nano["100x100"] == (slice(0, 50), slice(0, 50))
     assert central_slice(10, 1.0, 40.0) == slice(0, 10)
 
 
 def test_motion_metrics_ranges_and_sample_mask():
-    grid = get_config("nano").head.motion.grid  # 100 x 100, crop rows/cols 35..64
+    grid = MOTION_GRID.with_resolution(1.0)  # 100 x 100, crop rows/cols 35..64
     t_len = 2
     gt_inst = torch.zeros(2, t_len, 100, 100, dtype=torch.long)
     gt_inst[:, :, 40:44, 40:44] = 1  # inside the crop

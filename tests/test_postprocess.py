@@ -135,6 +135,40 @@ def test_rotate_nms_greedy_threshold():
     assert rotate_nms(bev, scores, 0.5, pre_max_size=1).tolist() == [3]
 
 
+def _greedy_rotate_nms_reference(bev, scores, thr):
+    """The textbook loop: walk by score, keep a box unless a kept box overlaps it by IoU > thr."""
+    order = torch.argsort(scores, descending=True, stable=True).tolist()
+    keep: list[int] = []
+    for i in order:
+        if all(float(rotated_iou(bev[i:i + 1], bev[k:k + 1])[0, 0]) <= thr for k in keep):
+            keep.append(i)
+    return keep
+
+
+def _greedy_circle_nms_reference(centres, scores, sq):
+    order = torch.argsort(scores, descending=True, stable=True).tolist()
+    keep: list[int] = []
+    for i in order:
+        if all(float(((centres[i] - centres[k]) ** 2).sum()) > sq for k in keep):
+            keep.append(i)
+    return keep
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_nms_equals_the_textbook_greedy_loop_on_crowded_random_boxes(seed):
+    g = torch.Generator().manual_seed(seed)
+    n = 60  # crowded: centres in 14 x 14 m, sizes 0.5-6 m, so many pairs overlap and chains of suppression form
+    bev = torch.cat([torch.rand(n, 2, generator=g) * 14, 0.5 + torch.rand(n, 2, generator=g) * 5.5,
+                     (torch.rand(n, 1, generator=g) - 0.5) * 2 * math.pi], 1)
+    scores = torch.rand(n, generator=g)
+    for thr in (0.0, 0.2, 0.5):
+        ours = rotate_nms(bev, scores, thr).tolist()
+        assert ours == _greedy_rotate_nms_reference(bev, scores, thr)
+        assert 0 < len(ours) < n
+    for sq in (1.0, 4.0):
+        assert circle_nms(bev[:, :2], scores, sq).tolist() == _greedy_circle_nms_reference(bev[:, :2], scores, sq)
+
+
 def test_circle_nms_squared_distance_inclusive():
     centres = torch.tensor([[0.0, 0.0], [0.9, 0.0], [1.0, 0.0], [1.5, 0.0], [0.0, -1.2]])
     scores = torch.tensor([0.9, 0.8, 0.85, 0.7, 0.6])

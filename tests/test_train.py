@@ -174,6 +174,25 @@ def test_two_steps_on_sample_data_through_the_cli(tmp_path):
     assert [r["iteration"] for r in records] == [1, 2]
     assert all(math.isfinite(r["loss"]) for r in records)
     assert (tmp_path / "latest.pth").is_file()
+    # export: weights only, fp16 storage, strict-loadable; the optimizer state is gone and values round to fp16
+    from beverse.checkpoint import load_checkpoint, read_state_dict
+    from beverse.config import get_config
+    from beverse.model.beverse import BEVerse
+
+    out = tmp_path / "demo.pth"
+    assert cli_main(["export", "--checkpoint", str(tmp_path / "latest.pth"), "--out", str(out), "--config", "nano",
+                     "--note", "two steps"]) == 0
+    assert out.stat().st_size < 0.6 * (tmp_path / "latest.pth").stat().st_size
+    raw = torch.load(out, weights_only=True)
+    assert set(raw) == {"meta", "state_dict"} and raw["meta"]["note"] == "two steps"
+    assert raw["state_dict"]["img_backbone.conv1.weight"].dtype == torch.float16
+    assert raw["state_dict"]["transformer.frustum"].dtype == torch.float32
+    src, _ = read_state_dict(tmp_path / "latest.pth")
+    model = BEVerse(get_config("nano"))
+    load_checkpoint(model, out, strict=True)
+    w = model.state_dict()["img_backbone.conv1.weight"]
+    assert w.dtype == torch.float32
+    torch.testing.assert_close(w, src["img_backbone.conv1.weight"].half().float(), rtol=0, atol=0)
 
 
 DDP_SCRIPT = """

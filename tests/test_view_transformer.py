@@ -4,7 +4,7 @@ import math
 import torch
 
 from beverse.config import DET_GRID, BEVGrid, ViewTransformerConfig
-from beverse.model.view_transformer import (CameraGeometry, PoolingPlan, TransformerLSS, bev_pool_index_add,
+from beverse.model.view_transformer import (CameraGeometry, TransformerLSS, bev_pool_index_add,
                                             frustum_to_ego, voxel_ranks)
 
 

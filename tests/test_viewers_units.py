@@ -14,7 +14,8 @@ from beverse.config import BEVGrid
 from beverse.testing import nuscenes_like_rig
 from viewers.bev_layers import IGNORE, forward_up, map_diff_rgb, resample_labels
 from viewers.colors import DIFF_COLORS, colormap, flow_to_rgb, instance_colors
-from viewers.depth import PixelOutsideImage, depth_to_network_input, entropy, expected_depth, pixel_cell
+from beverse.data.depth import depth_to_network_input
+from viewers.depth import PixelOutsideImage, entropy, expected_depth, pixel_cell
 from viewers.ego_car import ego_car_glb
 from viewers.frame import Boxes
 from viewers.frame_builder import cam_to_ego_matrix, network_intrinsic

@@ -6,15 +6,11 @@ frustum places cell ``j`` at network-input column ``u_j = j (W - 1) / (fW - 1)``
 """
 from __future__ import annotations
 
-from pathlib import Path
 
-import cv2
 import numpy as np
 
 from viewers.frame import DepthProbe
 
-DEPTH_PNG_SCALE = 1000.0
-"""Depth PNGs (uint16) store millimetres; 0 = no depth. Float (32-bit) PNG/EXR-like images are read as metres."""
 
 
 class PixelOutsideImage(ValueError):
@@ -65,30 +61,3 @@ def probe(camera: str, depth: np.ndarray, ray_points: np.ndarray, bins: np.ndarr
                       gt_depth=gt)
 
 
-def read_depth_png(path: str | Path) -> np.ndarray | None:
-    """A depth PNG -> ``[H, W]`` float32 metres (0 = unknown); None if missing or unreadable."""
-    if path is None or not Path(path).is_file():
-        return None
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        return None
-    if img.ndim == 3:
-        img = img[..., 0]
-    if img.dtype == np.uint16 or img.dtype == np.uint8:
-        return img.astype(np.float32) / DEPTH_PNG_SCALE
-    return img.astype(np.float32)
-
-
-def depth_to_network_input(depth: np.ndarray, post_rot: np.ndarray, post_trans: np.ndarray,
-                           image_size: tuple[int, int]) -> np.ndarray:
-    """Resample a stored-image depth map ``[h, w]`` onto the network-input pixels ``(H, W)`` through the inverse
-    image-view transform (p_net = P p_orig + b); nearest, 0 outside."""
-    h, w = image_size
-    P = np.asarray(post_rot, np.float64)[:2, :2]
-    b = np.asarray(post_trans, np.float64)[:2]
-    inv = np.linalg.inv(P)
-    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    src = (np.stack([uu, vv], -1) - b) @ inv.T
-    map_x, map_y = src[..., 0].astype(np.float32), src[..., 1].astype(np.float32)
-    return cv2.remap(depth.astype(np.float32), map_x, map_y, interpolation=cv2.INTER_NEAREST,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)

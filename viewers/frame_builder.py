@@ -20,7 +20,8 @@ from beverse.postprocess.detection import decode_detections
 from beverse.postprocess.motion import motion_postprocess
 from beverse.postprocess.semantic_map import semantic_indices
 from viewers import bev_layers
-from viewers.depth import depth_to_network_input, entropy, expected_depth, probe, read_depth_png
+from beverse.data.depth import depth_to_network_input, read_depth_png
+from viewers.depth import entropy, expected_depth, probe
 from viewers.frame import (BevImage, BevLayer, Boxes, CameraView, LiftedPoints, StudioFrame, Trajectory)
 from viewers.geometry3d import pixel_to_metric
 

@@ -37,6 +37,7 @@ from beverse.config import CAMERA_NAMES, CLASS_NAMES, DET_GRID, MAP_GRID, MOTION
 from beverse.data.augmentation import (BevAug, apply_image_aug, augment_boxes, augment_extrinsics, augment_points,
                                        bev_aug_matrix, image_aug_matrices, rotate_boxes, sample_bev_aug,
                                        sample_image_aug, wrap_yaw)
+from beverse.data.depth import cell_depth_targets, depth_to_network_input, read_depth_png
 from beverse.data.labels import motion_labels, rasterize_map
 from beverse.data.map_vectors import MapStore, MapVector, extract_map_vectors
 from beverse.data.nuscenes import DataError, NuScenesTables, SampleInfo, build_sample_info
@@ -84,12 +85,14 @@ class BEVerseDataset(torch.utils.data.Dataset):
 
     def __init__(self, dataroot: str | Path, version: str, config: BEVerseConfig, split: str | None = None,
                  train: bool = False, *, seed: int | None = None,
-                 train_resize_lim: tuple[float, float] | None = None, filter_empty_gt: bool = True) -> None:
+                 train_resize_lim: tuple[float, float] | None = None, filter_empty_gt: bool = True,
+                 depth_targets: bool = False) -> None:
         self.dataroot = Path(dataroot)
         self.version = version
         self.config = config
         self.train = train
         self.filter_empty_gt = filter_empty_gt
+        self.depth_targets = depth_targets
         self.tables = NuScenesTables(self.dataroot, version)
         self.maps = MapStore(self.dataroot)
         self.camera_names: tuple[str, ...] = CAMERA_NAMES
@@ -245,6 +248,20 @@ class BEVerseDataset(torch.utils.data.Dataset):
         return ({"imgs": imgs, "rots": rots, "trans": trans, "intrins": intrins, "post_rots": post_rots,
                  "post_trans": post_trans}, paths, depth_paths)
 
+    def _depth_targets(self, paths: dict[str, str | None], post_rots: torch.Tensor, post_trans: torch.Tensor
+                       ) -> torch.Tensor:
+        """``[N, fH, fW]`` present-frame depth (metres) at the pixels of the frustum rays, 0 where the dataroot has
+        no depth image or the pixel no depth."""
+        ds = self.config.view_transformer.downsample
+        fh, fw = self.image_size[0] // ds, self.image_size[1] // ds
+        out = torch.zeros(len(self.camera_names), fh, fw)
+        for ci, cam in enumerate(self.camera_names):
+            raw = read_depth_png(paths.get(cam))
+            if raw is not None:
+                net = depth_to_network_input(raw, post_rots[ci].numpy(), post_trans[ci].numpy(), self.image_size)
+                out[ci] = torch.from_numpy(cell_depth_targets(net, ds))
+        return out
+
     def _check_resize(self, size: tuple[int, int]) -> None:
         if self.train and not self._warned_resize and int(size[0] * self.resize_lim[1]) < self.image_size[1]:
             warnings.warn(f"train_resize_lim {self.resize_lim} on {size[0]}x{size[1]} images never fills the "
@@ -294,6 +311,8 @@ class BEVerseDataset(torch.utils.data.Dataset):
         item["img_is_valid"] = valid
         item["has_invalid_frame"] = bool((~valid).any())
         item["aug_transform"] = a_t
+        if self.depth_targets:
+            item["gt_depth"] = self._depth_targets(depth_paths[-1], inputs["post_rots"][-1], inputs["post_trans"][-1])
 
         frames = [self._label_frame(k, bev) for k in window[self.n_past:]]
         item["gt_boxes"], item["gt_labels"] = self._det_targets(frames[0])
@@ -318,7 +337,7 @@ def quaternion_yaw_from_matrix(pose: np.ndarray) -> float:
 
 _STACKED = ("imgs", "rots", "trans", "intrins", "post_rots", "post_trans", "future_egomotions", "img_is_valid",
             "aug_transform", "semantic_indices", "motion_segmentation", "motion_instance", "instance_centerness",
-            "instance_offset", "instance_flow")
+            "instance_offset", "instance_flow", "gt_depth")
 _LISTED = ("gt_boxes", "gt_labels", "meta")
 
 

@@ -643,7 +643,7 @@ def _pedestrian_graph(intersections: list[Intersection], inter_idx: dict[tuple[i
         edges.append(PedEdge(b, a, Polyline(pts[::-1]), crossing))
 
     for it in intersections:
-        c, hx, hy = it.center, it.half_x, it.half_y
+        c = it.center
         for heading, (s_from, s_to) in ((0.0, ((1, 1), (1, -1))), (math.pi, ((-1, 1), (-1, -1))),
                                         (math.pi / 2, ((1, 1), (-1, 1))), (-math.pi / 2, ((1, -1), (-1, -1)))):
             a, b = node_id[(it.index,) + s_from], node_id[(it.index,) + s_to]
@@ -966,7 +966,6 @@ def simulate_scene(world: World, scene_index: int, n_samples: int, seed: int) ->
               min(float(pts[:, 0].max()) + margin, world.size[0]), min(float(pts[:, 1].max()) + margin, world.size[1]))
     ego_start = ego_path.position(ego_s0)
 
-    tracks: list[tuple[str, str, np.ndarray, str, bool, int]] = []  # key, category, size, mode, rider, style
     movers_ped: list[_Mover] = []
     movers_veh: list[_Mover] = []
     ped_meta: list[tuple] = []

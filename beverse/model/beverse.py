@@ -85,6 +85,10 @@ class BEVerse(nn.Module):
         else:
             self.temporal_model = TemporalIdentity()
         self.pts_bbox_head = MultiTaskHead(cfg.head, vt.grid)
+        self.past_frames_grad = True
+        """Training only: ``False`` encodes the past frames' images without autograd (their BEV still reaches the
+        temporal model; the image encoder learns from the present frame), as BEVDet4D-style trainers do to save
+        about two thirds of the image encoder's backward. Inference is unaffected."""
 
     # ---- stages (paper names) -------------------------------------------------------------------------------
     def image_view_encoder(self, imgs: torch.Tensor) -> torch.Tensor:
@@ -133,7 +137,12 @@ class BEVerse(nn.Module):
             raise ValueError(f"imgs must be [B, S, N, 3, {self.cfg.image_encoder.image_size[0]}, "
                              f"{self.cfg.image_encoder.image_size[1]}] for preset {self.cfg.name}, got {tuple(imgs.shape)}")
         with _Timer(t, "image_encoder"):
-            out.image_features = self.image_view_encoder(batch["imgs"])
+            if self.training and not self.past_frames_grad and imgs.shape[1] > 1 and torch.is_grad_enabled():
+                with torch.no_grad():
+                    past = self.image_view_encoder(imgs[:, :-1])
+                out.image_features = torch.cat([past, self.image_view_encoder(imgs[:, -1:])], dim=1)
+            else:
+                out.image_features = self.image_view_encoder(imgs)
         if stop_after <= Stage.IMAGE_FEATURES:
             return out
         with _Timer(t, "view_transformer"):

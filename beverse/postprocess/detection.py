@@ -149,7 +149,18 @@ def rotate_nms(bev: torch.Tensor, scores: torch.Tensor, iou_threshold: float, pr
         order = order[:pre_max_size]
     cand = bev[order]
     n = cand.shape[0]
-    suppressed = torch.zeros(n, dtype=torch.bool, device=bev.device)
+    # Exact IoU only for the pairs (i < j) whose circumscribed circles overlap; every other pair has IoU 0. Then
+    # the greedy pass is a boolean-matrix walk: a kept box suppresses its later over-threshold partners.
+    centres = cand[:, :2].to(torch.float64)
+    radii = 0.5 * torch.hypot(cand[:, 2], cand[:, 3]).to(torch.float64)
+    d2 = ((centres[:, None, :] - centres[None, :, :]) ** 2).sum(-1)
+    near = torch.triu(d2 < (radii[:, None] + radii[None, :]) ** 2, diagonal=1)
+    ii, jj = torch.nonzero(near, as_tuple=True)
+    over = np.zeros((n, n), dtype=bool)
+    if ii.numel():
+        hit = (rotated_iou_pairs(cand[ii], cand[jj]) > iou_threshold).cpu().numpy()
+        over[ii.cpu().numpy()[hit], jj.cpu().numpy()[hit]] = True
+    suppressed = np.zeros(n, dtype=bool)
     keep: list[int] = []
     for i in range(n):
         if suppressed[i]:
@@ -157,10 +168,7 @@ def rotate_nms(bev: torch.Tensor, scores: torch.Tensor, iou_threshold: float, pr
         keep.append(i)
         if post_max_size is not None and len(keep) >= post_max_size:
             break
-        rest = torch.nonzero(~suppressed[i + 1:]).flatten() + i + 1
-        if rest.numel():
-            iou = rotated_iou(cand[i:i + 1], cand[rest])[0]
-            suppressed[rest[iou > iou_threshold]] = True
+        suppressed |= over[i]
     return order[torch.tensor(keep, dtype=torch.long, device=bev.device)]
 
 
@@ -171,14 +179,15 @@ def circle_nms(centres: torch.Tensor, scores: torch.Tensor, sq_dist_threshold: f
     order = torch.argsort(scores, descending=True, stable=True)
     pts = centres[order].to(torch.float64)
     n = pts.shape[0]
-    suppressed = torch.zeros(n, dtype=torch.bool, device=centres.device)
+    close = torch.triu(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1) <= sq_dist_threshold, diagonal=1)
+    close_np = close.cpu().numpy()
+    suppressed = np.zeros(n, dtype=bool)
     keep: list[int] = []
     for i in range(n):
         if suppressed[i]:
             continue
         keep.append(i)
-        d2 = ((pts[i + 1:] - pts[i]) ** 2).sum(-1)
-        suppressed[i + 1:] |= d2 <= sq_dist_threshold
+        suppressed |= close_np[i]
     if post_max_size is not None:
         keep = keep[:post_max_size]
     return order[torch.tensor(keep, dtype=torch.long, device=centres.device)]

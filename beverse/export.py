@@ -1,0 +1,29 @@
+"""``beverse export``: a training checkpoint -> a small weights-only file (the demo checkpoint's format).
+
+``beverse export --checkpoint runs/x/latest.pth --out sample_data/checkpoints/nano.pth --config nano --note "..."``
+drops the optimizer and schedule state, stores floating weights as float16 (``--fp32`` keeps them), and checks
+that the result loads strictly into the preset's model.
+"""
+from __future__ import annotations
+
+import argparse
+
+from beverse.checkpoint import export_weights, load_checkpoint
+from beverse.config import get_config
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="checkpoint written by `beverse train`")
+    parser.add_argument("--out", required=True, help="file to write (atomically)")
+    parser.add_argument("--config", required=True, help="preset the weights belong to (checked by a strict load)")
+    parser.add_argument("--note", default="", help="free text stored in the file's meta")
+    parser.add_argument("--fp32", action="store_true", help="keep float32 storage")
+
+
+def main(args: argparse.Namespace) -> int:
+    from beverse.model.beverse import BEVerse
+
+    size = export_weights(args.checkpoint, args.out, {"config": args.config, "note": args.note}, half=not args.fp32)
+    report = load_checkpoint(BEVerse(get_config(args.config)), args.out, strict=True)
+    print(f"{args.out}: {size / 1e6:.1f} MB, {report.loaded} tensors, loads strictly into {args.config}")
+    return 0
