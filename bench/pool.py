@@ -42,7 +42,7 @@ class PoolShape:
 
 SHAPES = {
     "tiny": PoolShape("tiny", (256, 704), 64),  # 6 x 59 x 16 x 44, 64 ch -> 128 x 128
-    "nano": PoolShape("nano", (128, 352), 32),  # 6 x 59 x 8 x 22, 32 ch -> 128 x 128
+    "nano": PoolShape("nano", (128, 352), 32, DET_GRID.with_resolution(1.6)),  # 6 x 59 x 8 x 22, 32 ch -> 64 x 64
 }
 
 

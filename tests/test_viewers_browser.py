@@ -32,7 +32,9 @@ def servers(tmp_path_factory):
     root = tmp_path_factory.mktemp("browser")
     opts = ServerOptions(port=0, viser_port=free_port(), rerun_port=None, recordings=root / "rec")
     model, dataset, random_weights, label = _model_and_data(root)
-    studio, vis = build_studio(model, dataset, opts, random_weights=random_weights, dataset_label=label)
+    checkpoint = None if random_weights else "sample_data/checkpoints/nano.pth"  # the label the GUI shows
+    studio, vis = build_studio(model, dataset, opts, random_weights=random_weights, checkpoint=checkpoint,
+                               dataset_label=label)
     srv = StudioServers(studio, vis, port=0).start()
     yield srv
     srv.stop()
@@ -102,6 +104,8 @@ def test_viser_page_shows_gui_and_scene(page, servers, tab_view, tmp_path):
         page.get_by_text(text, exact=True).first.wait_for(state="visible", timeout=60_000)
     if servers.studio.session.random_weights:
         assert page.get_by_text("RANDOM WEIGHTS", exact=False).first.is_visible()
+    else:
+        assert page.get_by_text("checkpoint sample_data/checkpoints/nano.pth", exact=False).first.is_visible()
     assert page.locator("canvas").count() >= 1
     _pose_for_screenshot(view, random_weights=servers.studio.session.random_weights)
 
