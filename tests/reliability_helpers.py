@@ -25,6 +25,19 @@ def studio_server(model, dataset, root: Path, label: str = "test", **options) ->
         srv.stop()
 
 
+@contextlib.contextmanager
+def fake_studio_server(tmp_path_factory, name: str, **options) -> Iterator[tuple[StudioServers, httpx.Client]]:
+    """:func:`studio_server` with the primed random-weights model on the in-test fake dataset, in a fresh temp
+    folder ``name``; torch on 2 threads."""
+    import torch
+    from test_app_fixtures import FakeDataset, primed_model
+
+    torch.set_num_threads(2)
+    root = tmp_path_factory.mktemp(name)
+    with studio_server(primed_model(), FakeDataset(root=root / "data"), root, **options) as pair:
+        yield pair
+
+
 def assert_serving(client: httpx.Client) -> None:
     """The server answers its cheap endpoints normally."""
     r = client.get("/api/health")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -13,6 +12,7 @@ import httpx
 import pytest
 import torch
 
+from bench.load import stop_server
 from beverse.checkpoint import save_checkpoint
 from beverse.cli import main as beverse_main
 from test_app_fixtures import free_port, primed_model
@@ -103,12 +103,7 @@ def test_serve_cli_end_to_end(dataroot, checkpoint, tmp_path):
         assert httpx.get(f"http://127.0.0.1:{rport}/", timeout=10).status_code == 200
         assert scenes[0]["name"] in httpx.get(base + "/").text
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_server(proc)
     for p in (port, vport, rport, gport):
         with pytest.raises(httpx.HTTPError):
             httpx.get(f"http://127.0.0.1:{p}/", timeout=2)

@@ -16,13 +16,12 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
 
 import viewers.record as record
 from app.dataset_view import DatasetView
 from app.recordings import STALE_TEMP_S, RecordingStore
 from app.session import ModelSession
-from reliability_helpers import assert_serving, studio_server
+from reliability_helpers import assert_serving, fake_studio_server
 from test_app_fixtures import FakeDataset, primed_model
 from test_viewers_rerun import check_content
 
@@ -31,10 +30,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
-    torch.set_num_threads(2)
-    root = tmp_path_factory.mktemp("recordings")
-    with studio_server(primed_model(), FakeDataset(root=root / "data"), root) as (srv, client):
-        yield srv, client
+    with fake_studio_server(tmp_path_factory, "recordings") as pair:
+        yield pair
 
 
 @pytest.fixture(scope="module")

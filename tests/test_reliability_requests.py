@@ -11,11 +11,9 @@ import json
 import socket
 
 import pytest
-import torch
 
 from app.api import MAX_BODY_BYTES
-from reliability_helpers import assert_serving, studio_server
-from test_app_fixtures import FakeDataset, primed_model
+from reliability_helpers import assert_serving, fake_studio_server
 
 S = "sample-0-2"
 GOOD_Y = {"min": -10.0, "max": 10.0, "step": 0.4}
@@ -139,10 +137,8 @@ CASES = [
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
-    torch.set_num_threads(2)
-    root = tmp_path_factory.mktemp("requests")
-    with studio_server(primed_model(), FakeDataset(root=root / "data"), root) as (srv, client):
-        yield srv, client
+    with fake_studio_server(tmp_path_factory, "requests") as pair:
+        yield pair
 
 
 @pytest.fixture(scope="module")
