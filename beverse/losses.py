@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from beverse.config import CLASS_NAMES, DetHeadConfig, HeadConfig, MapHeadConfig, MotionHeadConfig
+from beverse.data.depth import depth_bin_targets
 
 __all__ = [
     "clamped_sigmoid",
@@ -432,8 +433,6 @@ def depth_loss(depth: torch.Tensor, gt_depth: torch.Tensor, dbound: tuple[float,
     The target bin is the frustum depth ``d0 + k step`` nearest to the ground truth; cells without depth or outside
     the bins do not count. Returns the mean over counted cells (0 when there are none).
     """
-    from beverse.data.depth import depth_bin_targets
-
     if depth.shape[:2] + depth.shape[3:] != gt_depth.shape:
         raise ValueError(f"depth {tuple(depth.shape)} and gt_depth {tuple(gt_depth.shape)} do not match")
     bins, valid = depth_bin_targets(gt_depth, dbound)

@@ -10,6 +10,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
+
+from beverse.geometry import make_frustum
 
 DEPTH_PNG_SCALE = 1000.0
 """Depth PNGs (uint16) store millimetres; 0 = no depth. Float (32-bit) images are read as metres."""
@@ -45,13 +48,10 @@ def depth_to_network_input(depth: np.ndarray, post_rot: np.ndarray, post_trans: 
 
 
 def feature_cell_pixels(image_size: tuple[int, int], downsample: int) -> tuple[np.ndarray, np.ndarray]:
-    """Network-input (rows ``[fH]``, cols ``[fW]``) integer pixels that the LSS frustum puts feature cells at:
-    ``u_j = j (W - 1) / (fW - 1)`` (spec quirk 6, linspace over the full width), rounded."""
-    h, w = image_size
-    fh, fw = h // downsample, w // downsample
-    rows = np.rint(np.linspace(0, h - 1, fh)).astype(np.int64)
-    cols = np.rint(np.linspace(0, w - 1, fw)).astype(np.int64)
-    return rows, cols
+    """Network-input (rows ``[fH]``, cols ``[fW]``) integer pixels that the LSS frustum puts feature cells at
+    (the frustum's own u, v: ``u_j = j (W - 1) / (fW - 1)``, spec quirk 6), rounded."""
+    uvd = make_frustum(image_size, downsample, (1.0, 2.0, 1.0))[0].double().numpy()  # one depth: [fH, fW, 3]
+    return np.rint(uvd[:, 0, 1]).astype(np.int64), np.rint(uvd[0, :, 0]).astype(np.int64)
 
 
 def cell_depth_targets(net_depth: np.ndarray, downsample: int) -> np.ndarray:
@@ -61,11 +61,10 @@ def cell_depth_targets(net_depth: np.ndarray, downsample: int) -> np.ndarray:
     return np.ascontiguousarray(net_depth[np.ix_(rows, cols)], dtype=np.float32)
 
 
-def depth_bin_targets(cell_depth, dbound: tuple[float, float, float]):
+def depth_bin_targets(cell_depth: torch.Tensor, dbound: tuple[float, float, float]
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth (metres, any shape, tensor) -> (bin index ``long``, valid ``bool``): the frustum depth ``d0 + k step``
     nearest to it; invalid where the depth is 0 or outside ``[d0 - step/2, d0 + (D - 1/2) step)``."""
-    import torch
-
     d0, d1, step = dbound
     n_bins = int(round((d1 - d0) / step))
     k = torch.round((cell_depth - d0) / step).long()
