@@ -8,6 +8,10 @@
 * **re-decode**: after a grid change of one task (its x range shifted by 5 cells: same cell count as the trained
   grid), only that task runs again from the cached present BEV (and cached shared feature):
   ``model.decode(out, grids, tasks=(task,))``. Checked: re-decoding on the unchanged grid reproduces the outputs.
+* **fused vs reference**: the default forward runs the BEV-side modules through :mod:`beverse.model.fused` (BN
+  folded, sibling convolutions merged, present-frame-only temporal model; same function). The streaming frame and
+  the re-decodes are timed again with :func:`beverse.model.fused.reference_execution` (the modules' plain
+  forwards) in the same process, on the same inputs, and the outputs of the two are compared.
 * **post-processing** (``beverse.postprocess``): CenterPoint decode + NMS, map argmax, motion instances, timed
   separately; ``frame_s`` is the network only (image encoder .. decoders).
 
@@ -28,6 +32,7 @@ import torch
 from bench.common import emit, machine, peak_rss_mib, table
 from beverse.config import PRESETS, BEVGrid, get_config
 from beverse.info import count_flops
+from beverse.model import fused
 from beverse.model.beverse import BEVerse, StageOutputs, camera_geometry
 from beverse.testing import random_batch
 
@@ -146,6 +151,33 @@ def head_flops(cfg: Any) -> dict[str, float]:
     return res
 
 
+def reference_run(model: BEVerse, batch: dict[str, Any], fused_stream: StageOutputs, reps: int, warmup: int,
+                  grids: dict[str, BEVGrid]) -> dict[str, Any]:
+    """The streaming frame and the re-decodes with the reference (unfused) module forwards, same inputs."""
+    times: list[float] = []
+    stages: list[dict[str, float]] = []
+    past = fused_stream.bev_frames[:, :-1]
+    with fused.reference_execution():
+        for i in range(warmup + reps):
+            t0 = time.perf_counter()
+            out = streaming_forward(model, batch, past)
+            if i >= warmup:
+                times.append(time.perf_counter() - t0)
+                stages.append(dict(out.timings))
+        redec = {}
+        for task in model.cfg.head.tasks:
+            new_grid = shifted_grid(grids[task])
+            for _ in range(warmup):
+                redecode(model, out, task, new_grid)
+            redec[task] = _stats([redecode(model, out, task, new_grid)[0] for _ in range(reps)])
+    keys = list(dict.fromkeys(k for d in stages for k in d))
+    return {"streaming_s": _stats(times), "stages": {k: _stats([d.get(k, 0.0) for d in stages]) for k in keys},
+            "redecode_s": redec,
+            "max_abs_diff_vs_fused": {"present_bev": max_diff(out.present_bev, fused_stream.present_bev),
+                                      "outputs": max_diff(out.outputs, fused_stream.outputs)},
+            "max_abs_outputs": max_abs(out.outputs)}
+
+
 def _stats(xs: list[float]) -> dict[str, float]:
     return {"min": min(xs), "median": statistics.median(xs), "reps": len(xs)}
 
@@ -240,6 +272,8 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast:
             _, same = redecode(model, stream, task, grids[task])
             redec_check[task] = max_diff(same.outputs[task], stream.outputs[task])
 
+        reference = None if autocast else reference_run(model, batch, stream, reps, warmup, grids)
+
     autocast_check = None
     if autocast:  # accuracy of the reduced-precision run against fp32, relative to each output's magnitude
         with torch.inference_mode():
@@ -279,6 +313,7 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast:
                    "redecode_max_abs_diff": max(redec_check.values(), default=0.0)},
         "peak_rss_mib": peak_rss_mib(), "autocast": autocast, "autocast_vs_fp32": autocast_check,
         "params": model.trainable_parameters(),
+        "reference": reference,
     }
     # the goals are set for the nano preset on 2 cores; other presets report the same numbers without a verdict
     res["goals"] = {k: {"goal": g, "value": res[k], "met": (res[k] <= g if k != "streaming_speedup" else res[k] >= g)}
@@ -313,6 +348,20 @@ def render(r: dict[str, Any]) -> str:
     else:
         lines.append(f"frame_s {r['frame_s']:.3g} s, streaming_speedup {r['streaming_speedup']:.3g}, redecode_fraction "
                      f"{r['redecode_fraction']:.3g} (the goals are for nano)")
+    ref = r.get("reference")
+    if ref:
+        fr = r["stages"]
+        rows = [[k, v["median"] * 1e3, fr[k]["streaming"]["median"] * 1e3,
+                 v["median"] / max(fr[k]["streaming"]["median"], 1e-12)]
+                for k, v in ref["stages"].items() if k in fr and v["median"] > 2e-4]
+        rows.append(["**streaming frame**", ref["streaming_s"]["median"] * 1e3, r["frame_s"] * 1e3,
+                     ref["streaming_s"]["median"] / r["frame_s"]])
+        rows += [[f"re-decode {t}", v["median"] * 1e3, r["redecode_s"][t]["median"] * 1e3,
+                  v["median"] / r["redecode_s"][t]["median"]] for t, v in ref["redecode_s"].items()]
+        lines += ["", "fused inference vs the reference module forwards (streaming, same inputs, medians):", "",
+                  table(["stage (ms)", "reference", "fused", "speed-up"], rows),
+                  f"fused vs reference max |diff|: present BEV {ref['max_abs_diff_vs_fused']['present_bev']:.2g}, "
+                  f"outputs {ref['max_abs_diff_vs_fused']['outputs']:.2g} (max |output| {ref['max_abs_outputs']:.3g})", ""]
     c = r["checks"]
     lines.append(f"checks: streaming vs recompute-all max |diff| present BEV {c['streaming_vs_recompute_present_bev']:.2g}, "
                  f"outputs {c['streaming_vs_recompute_outputs']:.2g}; re-decode on the same grid "

@@ -5,6 +5,7 @@ import torch
 from torch import nn
 
 from beverse.config import MapHeadConfig
+from beverse.model import fused
 from beverse.model.layers import conv_bn_relu_head
 
 SEMANTIC_SEG = "semantic_seg"
@@ -23,4 +24,6 @@ class MapHead(nn.Module):
         self.task_heads = nn.ModuleDict({SEMANTIC_SEG: conv_bn_relu_head(in_channels, in_channels, cfg.num_classes)})
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if fused.active(self):
+            return fused.to_std(fused.sequential(self.task_heads[SEMANTIC_SEG], fused.to_cl(x)))
         return self.task_heads[SEMANTIC_SEG](x)
