@@ -172,3 +172,15 @@ def test_training_and_autograd_use_the_reference_path():
     assert fused._CACHE_ATTR not in det.__dict__
     with fused.reference_execution():
         assert not fused.active(det)
+
+
+def test_model_built_inside_inference_mode():
+    """Parameters created under inference_mode are inference tensors (no version counter): still fused, still equal."""
+    cfg = get_config("nano")
+    with torch.inference_mode():
+        model = BEVerse(cfg).eval()
+        x = torch.randn(1, 32, 64, 64)
+        out = model.pts_bbox_head(x)
+        with fused.reference_execution():
+            ref = model.pts_bbox_head(x)
+    assert_same(out, ref)

@@ -66,7 +66,9 @@ def active(module: nn.Module) -> bool:
 
 
 def _state_key(module: nn.Module) -> tuple:
-    return tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in
+    # inference tensors (a model built or moved inside torch.inference_mode) have no version counter: for them
+    # only a new storage (load_state_dict into fresh tensors, .to()) is seen
+    return tuple((t.data_ptr(), -1 if t.is_inference() else t._version, t.dtype, t.device) for t in
                  (*module.parameters(), *module.buffers()))
 
 
@@ -169,6 +171,12 @@ def conv_bn_act(block: nn.Module, x: Tensor) -> Tensor:
 
     w, b = cached(block, build)
     conv = block.conv
+    return F.relu_(F.conv2d(x, w, b, conv.stride, conv.padding))
+
+
+def conv_bn_relu(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor, owner: nn.Module) -> Tensor:
+    """``relu(bn(conv(x)))`` with the BN folded, cached on ``owner`` (a module whose parameters include both)."""
+    w, b = cached(owner, lambda _: _conv_bn(conv, bn))
     return F.relu_(F.conv2d(x, w, b, conv.stride, conv.padding))
 
 

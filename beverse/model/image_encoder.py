@@ -8,6 +8,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from beverse.config import ResNetConfig, SwinConfig
+from beverse.model import fused
 from beverse.model.resnet import ResNet
 from beverse.model.swin import SwinTransformer
 from beverse.model.task_encoder import Up
@@ -41,4 +42,5 @@ class FPN_LSS(nn.Module):  # noqa: N801 (paper / checkpoint name)
         high_res, low_res = feats
         if high_res.shape[1] + low_res.shape[1] != self.in_channels:
             raise ValueError(f"channels {high_res.shape[1]} + {low_res.shape[1]} != in_channels {self.in_channels}")
-        return self.up(low_res, high_res)
+        out = self.up(low_res, high_res)
+        return fused.to_std(out) if fused.active(self) else out

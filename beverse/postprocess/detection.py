@@ -136,6 +136,14 @@ def rotated_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 # ---------------------------------------------------------------------------------------------------------------
 # NMS
 # ---------------------------------------------------------------------------------------------------------------
+def pairwise_sq_dist(pts: torch.Tensor) -> torch.Tensor:
+    """``pts [N, 2] -> [N, N]`` squared distances ``dx * dx + dy * dy`` (the same sum, in the same order, as
+    ``((p_i - p_j) ** 2).sum(-1)``, without a reduction over a size-2 dimension, which is ~4x slower on CPU)."""
+    dx = pts[:, None, 0] - pts[None, :, 0]
+    dy = pts[:, None, 1] - pts[None, :, 1]
+    return dx * dx + dy * dy
+
+
 def rotate_nms(bev: torch.Tensor, scores: torch.Tensor, iou_threshold: float, pre_max_size: int | None = None,
                post_max_size: int | None = None) -> torch.Tensor:
     """Greedy NMS on rotated BEV boxes ``bev [N, 5]`` (x, y, x_size, y_size, yaw).
@@ -153,7 +161,7 @@ def rotate_nms(bev: torch.Tensor, scores: torch.Tensor, iou_threshold: float, pr
     # the greedy pass is a boolean-matrix walk: a kept box suppresses its later over-threshold partners.
     centres = cand[:, :2].to(torch.float64)
     radii = 0.5 * torch.hypot(cand[:, 2], cand[:, 3]).to(torch.float64)
-    d2 = ((centres[:, None, :] - centres[None, :, :]) ** 2).sum(-1)
+    d2 = pairwise_sq_dist(centres)
     near = torch.triu(d2 < (radii[:, None] + radii[None, :]) ** 2, diagonal=1)
     ii, jj = torch.nonzero(near, as_tuple=True)
     over = np.zeros((n, n), dtype=bool)
@@ -179,7 +187,7 @@ def circle_nms(centres: torch.Tensor, scores: torch.Tensor, sq_dist_threshold: f
     order = torch.argsort(scores, descending=True, stable=True)
     pts = centres[order].to(torch.float64)
     n = pts.shape[0]
-    close = torch.triu(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1) <= sq_dist_threshold, diagonal=1)
+    close = torch.triu(pairwise_sq_dist(pts) <= sq_dist_threshold, diagonal=1)
     close_np = close.cpu().numpy()
     suppressed = np.zeros(n, dtype=bool)
     keep: list[int] = []
