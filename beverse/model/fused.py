@@ -1,21 +1,26 @@
-"""Fused inference: exact reformulations of the BEV-side modules for eval-mode forwards without autograd.
+"""Fused inference: exact reformulations of the convolutional modules for eval-mode forwards without autograd.
 
-The reference modules (temporal model, task encoder, decoders) are kept as the paper and the checkpoints name them;
-in eval mode under ``torch.no_grad()`` their ``forward`` calls the functions here instead, which compute the same
-function from the same parameters with fewer, larger kernels:
+The reference modules keep the paper's structure and the checkpoints' names; in eval mode under ``torch.no_grad()``
+or ``torch.inference_mode()`` (and without autocast) their ``forward`` calls the functions here instead, which
+compute the same function from the same parameters with fewer, larger kernels:
 
 * BatchNorm (running statistics) folded into the preceding convolution: ``w' = w * s``, ``b' = beta - mu * s``
-  with ``s = gamma / sqrt(var + eps)``.
-* Sibling convolutions reading the same input merged into one (the 36 CenterPoint sub-heads of the nano preset, the
-  motion task heads, a BasicBlock's first conv and its strided shortcut, a TemporalBlock's 1x1 entries and its
-  projection); their second layers become one grouped convolution.
-* A spatially constant input (the temporal pyramid pooling, the ego-pose channels) enters as a per-frame bias.
-* The last TemporalBlock only evaluates the frames the present output depends on.
+  with ``s = gamma / sqrt(var + eps)`` (ResNet image encoder, FPN neck, task encoders, decoders, temporal model).
+* Sibling convolutions reading the same input merged into one: the CenterPoint sub-heads (36 in nano: one
+  32 -> 576 conv, their second layers one grouped conv), the motion task heads, a task-encoder BasicBlock's conv1
+  and its strided shortcut, a TemporalBlock's three 1x1 entries and its projection.
+* Concatenated conv inputs split by part: the iterative-flow step computes the latent's share once for all steps;
+  the temporal pyramid pooling (spatially constant) enters the aggregation as a per-frame bias.
+* The last TemporalBlock only evaluates the present frame (the model's only output), the one before it the frames
+  that one reads.
+* Channels-last (NHWC) storage inside, the standard layout at module outputs.
 
-Results equal the reference to float rounding (``tests/test_fused.py``). The folded weights are cached per module
-and rebuilt when any parameter or buffer changes (``data_ptr`` / ``_version``: ``load_state_dict``, an optimiser
-step, a BN statistics update or ``.to()`` all invalidate). :func:`reference_execution` switches back to the
-reference forwards (the benchmark runs both in one process).
+Results equal the reference to float rounding (``tests/test_fused.py``; the bench prints the max |diff| of every
+run). The folded weights are cached per module and rebuilt when a parameter or buffer changes (``data_ptr`` and
+``_version``: ``load_state_dict``, an optimiser step, a BN statistics update, ``.to()``). Not seen: in-place edits
+through ``.data``, and in-place edits of parameters that are themselves inference tensors (created inside
+``inference_mode``), which have no version counter. :func:`reference_execution` switches the whole process back to
+the reference forwards (the benchmark times both in one run).
 """
 from __future__ import annotations
 
