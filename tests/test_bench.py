@@ -74,6 +74,10 @@ def test_bench_e2e_quick():
     assert checks["streaming_vs_recompute_present_bev"] < 1e-5
     assert checks["streaming_vs_recompute_outputs"] < 1e-4
     assert checks["redecode_max_abs_diff"] < 1e-5
+    ref = r["reference"]  # the reference module forwards, same run and inputs
+    assert ref["streaming_s"]["median"] > 0 and set(ref["redecode_s"]) == {"map", "3dod", "motion"}
+    assert ref["max_abs_diff_vs_fused"]["present_bev"] < 1e-4 and ref["max_abs_diff_vs_fused"]["outputs"] < 1e-4
+    assert ref["max_abs_outputs"] > 0
 
 
 def test_bench_viewer_quick():

@@ -343,9 +343,7 @@ def _build_sequential(seq: nn.Sequential) -> list[tuple[str, Any]]:
             ops.append(("conv", (w, b, m.stride, m.padding, m.groups)))
         elif isinstance(m, nn.ReLU):
             ops.append(("relu", None))
-        elif isinstance(m, nn.BatchNorm2d):
-            ops.append(("module", m))
-        else:
+        else:  # a BN without a conv before it, an upsample, ...: as it is
             ops.append(("module", m))
         i += 1
     return ops
