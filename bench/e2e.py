@@ -129,6 +129,14 @@ def redecode(model: BEVerse, base: StageOutputs, task: str, grid: BEVGrid) -> tu
     return time.perf_counter() - t0, out
 
 
+def redecode_times(model: BEVerse, base: StageOutputs, task: str, grid: BEVGrid, reps: int, warmup: int
+                   ) -> list[float]:
+    """Seconds of ``reps`` re-decodes of ``task`` on ``grid`` (after ``warmup`` untimed ones)."""
+    for _ in range(warmup):
+        redecode(model, base, task, grid)
+    return [redecode(model, base, task, grid)[0] for _ in range(reps)]
+
+
 def head_flops(cfg: Any) -> dict[str, float]:
     """GFLOPs of the multi-task head per part (shared encoder, each task's sampler + encoder + decoder), on ``meta``."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -164,12 +172,8 @@ def reference_run(model: BEVerse, batch: dict[str, Any], fused_stream: StageOutp
             if i >= warmup:
                 times.append(time.perf_counter() - t0)
                 stages.append(dict(out.timings))
-        redec = {}
-        for task in model.cfg.head.tasks:
-            new_grid = shifted_grid(grids[task])
-            for _ in range(warmup):
-                redecode(model, out, task, new_grid)
-            redec[task] = _stats([redecode(model, out, task, new_grid)[0] for _ in range(reps)])
+        redec = {task: _stats(redecode_times(model, out, task, shifted_grid(grids[task]), reps, warmup))
+                 for task in model.cfg.head.tasks}
     keys = list(dict.fromkeys(k for d in stages for k in d))
     return {"streaming_s": _stats(times), "stages": {k: _stats([d.get(k, 0.0) for d in stages]) for k in keys},
             "redecode_s": redec,
@@ -261,14 +265,10 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast:
         assert ref is not None and stream is not None
         # re-decode of each task after a grid change, and the unchanged-grid identity check
         grids = model.pts_bbox_head.default_grids()
-        redec: dict[str, list[float]] = {t: [] for t in cfg.head.tasks}
+        redec: dict[str, list[float]] = {}
         redec_check: dict[str, float] = {}
         for task in cfg.head.tasks:
-            new_grid = shifted_grid(grids[task])
-            for _ in range(warmup):
-                redecode(model, stream, task, new_grid)
-            for _ in range(reps):
-                redec[task].append(redecode(model, stream, task, new_grid)[0])
+            redec[task] = redecode_times(model, stream, task, shifted_grid(grids[task]), reps, warmup)
             _, same = redecode(model, stream, task, grids[task])
             redec_check[task] = max_diff(same.outputs[task], stream.outputs[task])
 

@@ -70,16 +70,17 @@ def active(module: nn.Module) -> bool:
             and not torch.is_autocast_enabled("cpu"))
 
 
-def _state_key(module: nn.Module) -> tuple:
+def _state_key(modules: tuple[nn.Module, ...]) -> tuple:
     # inference tensors (a model built or moved inside torch.inference_mode) have no version counter: for them
     # only a new storage (load_state_dict into fresh tensors, .to()) is seen
-    return tuple((t.data_ptr(), -1 if t.is_inference() else t._version, t.dtype, t.device) for t in
-                 (*module.parameters(), *module.buffers()))
+    return tuple((t.data_ptr(), -1 if t.is_inference() else t._version, t.dtype, t.device) for m in modules
+                 for t in (*m.parameters(), *m.buffers()))
 
 
-def cached(module: nn.Module, build: Callable[[nn.Module], Any]) -> Any:
-    """``build(module)`` cached on the module until one of its parameters or buffers changes."""
-    key = _state_key(module)
+def cached(module: nn.Module, build: Callable[[nn.Module], Any], deps: tuple[nn.Module, ...] | None = None) -> Any:
+    """``build(module)`` cached on ``module`` until a parameter or buffer of ``deps`` (default: the module itself)
+    changes."""
+    key = _state_key(deps or (module,))
     entry = module.__dict__.get(_CACHE_ATTR)
     if entry is None or entry[0] != key:
         entry = (key, build(module))
@@ -169,20 +170,15 @@ def task_heads(heads: nn.ModuleDict, x: Tensor) -> dict[str, Tensor]:
 
 
 # ---- generic conv + BN (+ ReLU) blocks ------------------------------------------------------------------------
+def conv_bn_relu(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor) -> Tensor:
+    """``relu(bn(conv(x)))`` with the BN folded (cached on ``conv``, rebuilt when ``conv`` or ``bn`` changes)."""
+    w, b = cached(conv, lambda _: _conv_bn(conv, bn), deps=(conv, bn))
+    return F.relu_(F.conv2d(x, w, b, conv.stride, conv.padding))
+
+
 def conv_bn_act(block: nn.Module, x: Tensor) -> Tensor:
     """ConvModule (``conv``/``bn``) or ConvBlock (``conv``/``norm``): folded conv + ReLU."""
-    def build(m: nn.Module) -> tuple[Tensor, Tensor]:
-        return _conv_bn(m.conv, m.bn if hasattr(m, "bn") else m.norm)
-
-    w, b = cached(block, build)
-    conv = block.conv
-    return F.relu_(F.conv2d(x, w, b, conv.stride, conv.padding))
-
-
-def conv_bn_relu(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor, owner: nn.Module) -> Tensor:
-    """``relu(bn(conv(x)))`` with the BN folded, cached on ``owner`` (a module whose parameters include both)."""
-    w, b = cached(owner, lambda _: _conv_bn(conv, bn))
-    return F.relu_(F.conv2d(x, w, b, conv.stride, conv.padding))
+    return conv_bn_relu(block.conv, block.bn if hasattr(block, "bn") else block.norm, x)
 
 
 def _build_basic_block(block: nn.Module) -> dict[str, Any]:

@@ -88,7 +88,7 @@ class ResNet(nn.Module):
     def forward(self, x: Tensor) -> list[Tensor]:
         """``[B, 3, H, W]`` -> list of feature maps, one per out_index (in that order)."""
         if fused.active(self):  # channels-last, stem BN folded (beverse.model.fused)
-            x = self.maxpool(fused.conv_bn_relu(self.conv1, self.bn1, fused.to_cl(x), owner=self))
+            x = self.maxpool(fused.conv_bn_relu(self.conv1, self.bn1, fused.to_cl(x)))
         else:
             x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         outs: dict[int, Tensor] = {}

@@ -25,5 +25,5 @@ class MapHead(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if fused.active(self):
-            return fused.to_std(fused.sequential(self.task_heads[SEMANTIC_SEG], fused.to_cl(x)))
+            return fused.task_heads(self.task_heads, x)[SEMANTIC_SEG]
         return self.task_heads[SEMANTIC_SEG](x)
