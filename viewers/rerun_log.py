@@ -66,7 +66,7 @@ def blueprint() -> rrb.Blueprint:
     right = rrb.Vertical(bev, rrb.BarChartView(name="depth distribution (CAM_FRONT centre)", origin="depth/probe"),
                          rrb.TimeSeriesView(name="timings", origin="timings"), row_shares=[3, 2, 1])
     left = rrb.Vertical(cams, rrb.Spatial3DView(name="3D", origin="world"), row_shares=[2, 3])
-    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[3, 2]), rrb.TimePanel(expanded=True),
+    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[3, 2]), rrb.TimePanel(state="expanded"),
                          collapse_panels=False)
 
 
