@@ -18,7 +18,7 @@ from beverse.model.heads.semantic_map import MapHead
 from beverse.model.layers import Bottleneck
 from beverse.model.task_encoder import BevEncode
 
-OFFICIAL_KEYS = Path("/work/shared/spec/official_keys_tiny.tsv")
+OFFICIAL_KEYS = Path(__file__).resolve().parent / "data" / "official_keys_tiny.tsv"  # tests/data/README.md
 MOTION_KEYS = ("segmentation", "instance_center", "instance_offset", "instance_flow")
 DIST_KEYS = ("present_mu", "present_log_sigma", "future_mu", "future_log_sigma")
 
@@ -29,8 +29,6 @@ def n_params(module: nn.Module) -> int:
 
 def official_entries(prefix: str) -> list[tuple[str, tuple[int, ...], str]]:
     """(name without prefix, shape, dtype) of the official Tiny key lines under ``prefix``."""
-    if not OFFICIAL_KEYS.exists():
-        pytest.skip("official key list not available")
     out = []
     for line in OFFICIAL_KEYS.read_text().splitlines()[1:]:
         name, shape, dtype = line.split("\t")

@@ -17,7 +17,7 @@ from beverse.model.swin import (
     shifted_window_mask, shifted_window_regions, unfold_2x2,
 )
 
-SPEC_DIR = Path(__file__).resolve().parents[2] / "shared" / "spec"
+DATA_DIR = Path(__file__).resolve().parent / "data"  # official state-dict manifests (tests/data/README.md)
 SWIN_T = SwinConfig()
 SWIN_S = SwinConfig(depths=(2, 2, 18, 2))
 TOY_SWIN = SwinConfig(embed_dims=16, depths=(2, 2, 2, 2), num_heads=(1, 2, 2, 4), window_size=3,
@@ -30,7 +30,7 @@ def trainable(module: nn.Module) -> int:
 
 def official_entries(tsv: str, prefixes: tuple[str, ...]) -> list[tuple[str, tuple[int, ...], str]]:
     rows = []
-    for line in (SPEC_DIR / tsv).read_text().splitlines()[1:]:
+    for line in (DATA_DIR / tsv).read_text().splitlines()[1:]:
         name, shape, dtype = line.split("\t")
         if name.startswith(prefixes):
             rows.append((name, tuple(int(s) for s in shape.split(",")) if shape else (), dtype))

@@ -15,9 +15,7 @@ from beverse.info import summary
 from beverse.model.beverse import BEVerse, Stage
 from beverse.testing import random_batch
 
-SPEC = Path(__file__).resolve().parents[2] / "shared" / "spec"
-if not SPEC.is_dir():  # CI lays shared/ beside the clone
-    SPEC = Path(__file__).resolve().parents[1].parent / "shared" / "spec"
+DATA_DIR = Path(__file__).resolve().parent / "data"  # official state-dict manifests (tests/data/README.md)
 
 
 def meta_model(name: str) -> BEVerse:
@@ -39,9 +37,7 @@ def test_parameter_counts_match_the_paper(name, params, entries):
 
 @pytest.mark.parametrize("name", ["tiny", "small"])
 def test_state_dict_equals_official_manifest(name):
-    manifest = SPEC / f"official_keys_{name}.tsv"
-    if not manifest.exists():
-        pytest.skip(f"official manifest not found at {manifest}")
+    manifest = DATA_DIR / f"official_keys_{name}.tsv"
     official = [ln for ln in manifest.read_text().splitlines() if ln and not ln.startswith("#")]
     assert manifest_lines(meta_model(name)) == official
 
