@@ -14,7 +14,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 # sub-command -> (module implementing add_arguments(parser) and main(args) -> int, help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("beverse.info", "model summary: parameters, state-dict keys, GFLOPs"),
-    "generate": ("beverse.data.generate_cli", "write a synthetic nuScenes-schema dataroot"),
+    "generate": ("beverse.synth.cli", "write a synthetic nuScenes-schema dataroot"),
     "train": ("beverse.train", "train a preset"),
     "eval": ("beverse.evaluate", "evaluate a checkpoint (det / map / motion metrics)"),
     "export": ("beverse.export", "write a training checkpoint's weights as a small (fp16) file"),

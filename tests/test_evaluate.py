@@ -174,7 +174,7 @@ def test_cli_on_sample_data_with_the_devkit(tmp_path):
 def test_generated_dataroot_train_then_eval_through_the_cli(tmp_path):
     """End to end on a freshly generated 1-scene dataroot: `beverse train` 2 steps, then `beverse eval` with the
     devkit on the whole scene (motion is scored on the samples whose 7 frames are valid)."""
-    pytest.importorskip("beverse.data.generate_cli")
+    pytest.importorskip("beverse.synth.cli")
     pytest.importorskip("nuscenes.eval.detection.evaluate")
     from beverse.cli import main as cli_main
 

@@ -1,4 +1,4 @@
-"""Tests of the synthetic nuScenes generator (beverse.data.world / render / writer).
+"""Tests of the synthetic nuScenes generator (beverse.synth).
 
 A 1-scene x 8-sample dataroot at 352x198 is generated once into a temporary directory. Geometry checks re-derive
 every projection from the written tables only (quaternions, calibrations, ego poses), independently of the renderer.
@@ -17,10 +17,13 @@ from shapely import STRtree
 from shapely.geometry import Point, Polygon
 from shapely.ops import unary_union
 
-from beverse.config import CLASS_NAMES
-from beverse.data.world import box_corners, build_world, simulate_scene
 from beverse.cli import main as cli_main
-from beverse.data.writer import GenerateOptions, OutputExistsError, generate_dataset, map_expansion
+from beverse.config import CLASS_NAMES
+from beverse.synth.agents import simulate_scene
+from beverse.synth.geometry import box_corners
+from beverse.synth.maps import map_expansion
+from beverse.synth.world import build_world
+from beverse.synth.writer import GenerateOptions, OutputExistsError, generate_dataset
 
 VERSION = "v1.0-mini"
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",

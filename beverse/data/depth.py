@@ -2,7 +2,7 @@
 per-feature-cell depth targets for the optional auxiliary depth loss.
 
 Depth PNGs live at ``depth/<CAM>/<image stem>.png`` (the synthetic world writes them; see
-``beverse.data.writer``): uint16 millimetres of camera-frame z, 0 = no depth.
+``beverse.synth.writer``): uint16 millimetres of camera-frame z, 0 = no depth.
 """
 from __future__ import annotations
 
