@@ -91,7 +91,7 @@ class DatasetView:
 
     def frame_tokens(self, token: str, n_frames: int) -> list[str]:
         """Tokens of the ``n_frames`` input frames of a sample (oldest first, present last); a past frame outside
-        the scene is the present sample itself (the dataset then repeats the present cameras, spec 7.2)."""
+        the scene is the present sample itself (the dataset then repeats the present cameras, docs/PAPER_TO_CODE.md §7.2)."""
         scene, i = self.locate(token)
         out = []
         for k in range(i - n_frames + 1, i + 1):

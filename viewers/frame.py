@@ -154,8 +154,62 @@ class DepthProbe:
 
 
 @dataclass
+class CameraPart:
+    """The per-sample part of a frame: everything that depends on the sample only (not on grids, switches or
+    display settings), built once per sample by the frame pipeline.
+
+    cameras: the present frame's 6 cameras (images, depth summaries, GT depth); depth ``[N, D, fH, fW]`` depth-bin
+    probabilities of the present frame; geometry ``[N, D, fH, fW, 3]`` ego points of its frustum; bins ``[D]``
+    metres; image_size (H, W) of the network input; points: lifted frustum points; gt_boxes (None without labels);
+    feature_norm: the per-frame BEV feature norm layer (``[S, H, W, 3]``, each frame in its own ego frame);
+    centre_probe: the depth distribution at the centre of CAM_FRONT.
+    """
+
+    sample_token: str
+    scene_token: str
+    scene_name: str
+    index_in_scene: int
+    timestamp: float
+    cameras: list[CameraView]
+    depth: np.ndarray
+    geometry: np.ndarray
+    bins: np.ndarray
+    image_size: tuple[int, int]
+    points: LiftedPoints
+    gt_boxes: Boxes | None
+    feature_norm: BevImage | None
+    centre_probe: DepthProbe | None
+    n_future: int
+    random_weights: bool = False
+
+    def camera_index(self, camera: str) -> int:
+        names = [c.name for c in self.cameras]
+        if camera not in names:
+            raise KeyError(f"unknown camera {camera!r}; cameras are {', '.join(names)}")
+        return names.index(camera)
+
+
+@dataclass
+class TaskLayer:
+    """One task's part of a frame on one grid, post-processed: what its grid sampler, decoder and post-processing
+    give for (sample, task, grid, alignment, temporal switch). ``bev`` holds the task's BEV layers; ``boxes`` the
+    decoded detections (all of them: a score threshold is a display setting); ``trajectories`` the motion
+    instances' centre tracks; ``map_iou`` per-class IoU against the GT (percent) when there is GT."""
+
+    task: str
+    grid: BEVGrid
+    bev: dict[BevLayer, BevImage] = field(default_factory=dict)
+    boxes: Boxes | None = None
+    trajectories: list[Trajectory] = field(default_factory=list)
+    map_iou: dict[str, float] | None = None
+    build_s: float = 0.0
+
+
+@dataclass
 class StudioFrame:
-    """Everything the viewers draw for one keyframe."""
+    """Everything the viewers draw for one keyframe: a :class:`CameraPart` plus one :class:`TaskLayer` per task
+    (``part`` and ``layers``; viewers redraw only the pieces whose object changed), flattened into the fields
+    below for simple consumers (API, share, recordings)."""
 
     sample_token: str
     scene_token: str
@@ -176,3 +230,5 @@ class StudioFrame:
     timings: dict[str, float] = field(default_factory=dict)
     counters: dict[str, object] = field(default_factory=dict)
     random_weights: bool = False
+    part: CameraPart | None = None
+    layers: dict[str, TaskLayer] = field(default_factory=dict)

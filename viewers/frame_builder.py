@@ -1,11 +1,17 @@
-"""Model results of one keyframe -> :class:`viewers.frame.StudioFrame` (post-processing included).
+"""Model results of one keyframe -> the pieces of a :class:`viewers.frame.StudioFrame` (post-processing included).
 
-Inputs are one dataset item (unbatched tensors, spec 7.3 layout) and a :class:`beverse.model.beverse.StageOutputs`
+A frame is a per-sample :class:`viewers.frame.CameraPart` (:func:`camera_part`) plus one
+:class:`viewers.frame.TaskLayer` per task (:func:`task_layer`: the detection / map / motion post-processing and
+layer colouring of that task only), put together by :func:`compose_frame`. The frame pipeline
+(:mod:`viewers.pipeline`) caches each piece by what it depends on; :func:`build_frame` builds all at once.
+
+Inputs are one dataset item (unbatched tensors, docs/PAPER_TO_CODE.md §7.3 layout) and a :class:`beverse.model.beverse.StageOutputs`
 with batch 1 whose ``depth`` holds the **present frame only** (``[1, 1, N, D, fH, fW]``), ``bev_frames``
 ``[1, S, C, H, W]`` and the decoder ``outputs`` of the tasks that ran, on ``outputs.grids``.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
@@ -22,7 +28,8 @@ from beverse.postprocess.semantic_map import semantic_indices
 from viewers import bev_layers
 from beverse.data.depth import depth_to_network_input, read_depth_png
 from viewers.depth import entropy, expected_depth, probe
-from viewers.frame import (BevImage, BevLayer, Boxes, CameraView, LiftedPoints, StudioFrame, Trajectory)
+from viewers.frame import (BevImage, BevLayer, Boxes, CameraPart, CameraView, DepthProbe, LiftedPoints,
+                           StudioFrame, TaskLayer, Trajectory)
 from viewers.geometry3d import pixel_to_metric
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
@@ -150,77 +157,120 @@ def gt_boxes_of(item: Mapping[str, Any]) -> Boxes | None:
     return Boxes.from_bottom_boxes(boxes[keep], labels[keep])
 
 
-def build_frame(model: BEVerse, item: Mapping[str, Any], out: StageOutputs, context: SampleContext = SampleContext(),
-                options: FrameOptions = FrameOptions(), random_weights: bool = False) -> StudioFrame:
-    """Everything the viewers draw for one keyframe (see the module docstring for the inputs)."""
+def camera_part(model: BEVerse, item: Mapping[str, Any], depth: torch.Tensor, bev_frames: torch.Tensor | None,
+                context: SampleContext = SampleContext(), options: FrameOptions = FrameOptions(),
+                random_weights: bool = False) -> CameraPart:
+    """The per-sample part: depth ``[N, D, fH, fW]`` (or ``[1, 1, N, D, fH, fW]``) of the present frame, the
+    frames' BEV ``[1, S, C, H, W]`` (feature-norm layer; None to skip)."""
     cfg = model.cfg
     meta = item.get("meta", {}) or {}
     image_size = tuple(cfg.image_encoder.image_size)
-    bins = model.transformer.depth_values.detach().cpu().numpy()
-    depth = _np(out.depth)[0, -1]  # [N, D, fH, fW]
+    bins = _np(model.transformer.depth_values).astype(np.float32)
+    d = _np(depth)
+    d = d.reshape(d.shape[-4:])  # [N, D, fH, fW]
+    device = model.transformer.depth_values.device
     with torch.no_grad():
-        geometry = model.transformer.geometry(present_geometry(item))[0].cpu().numpy()  # [N, D, fH, fW, 3]
+        cams = present_geometry(item)
+        cams = CameraGeometry(*(t.to(device) for t in (cams.rots, cams.trans, cams.intrins, cams.post_rots,
+                                                        cams.post_trans)))
+        geometry = _np(model.transformer.geometry(cams)[0]).astype(np.float32)  # [N, D, fH, fW, 3]
     images = denormalize(item["imgs"][-1])
     rots, trans = _np(item["rots"])[-1], _np(item["trans"])[-1]
     intrins, post_rots, post_trans = _np(item["intrins"])[-1], _np(item["post_rots"])[-1], _np(item["post_trans"])[-1]
-    exp_d, ent = expected_depth(depth, bins), entropy(depth)
+    exp_d, ent = expected_depth(d, bins), entropy(d)
     gts = gt_depth_images(item, image_size)
     cameras = [CameraView(name, images[i], network_intrinsic(intrins[i], post_rots[i], post_trans[i]),
                           cam_to_ego_matrix(rots[i], trans[i]), exp_d[i], ent[i], gts[i])
                for i, name in enumerate(CAMERA_NAMES)]
-
-    grids = dict(out.grids)
-    bev: dict[BevLayer, BevImage] = {}
-    pred_boxes = Boxes.empty()
-    if "3dod" in out.outputs:
-        det_grid = grids["3dod"]
-        dets = decode_detections(out.outputs["3dod"], replace(cfg.head.det, grid=det_grid))[0]
-        pred_boxes = Boxes.from_bottom_boxes(_np(dets.boxes), _np(dets.labels), _np(dets.scores))
-        heat = np.max(np.concatenate([_np(torch.sigmoid(g["heatmap"]))[0] for g in out.outputs["3dod"]]), 0)
-        bev[BevLayer.DET_HEATMAP] = BevImage(BevLayer.DET_HEATMAP, bev_layers.heatmap_rgb(heat)[None], det_grid)
-
-    iou = None
-    if "map" in out.outputs:
-        map_grid = grids["map"]
-        pred = _np(semantic_indices(out.outputs["map"]))[0]
-        bev[BevLayer.MAP_PRED] = BevImage(BevLayer.MAP_PRED, bev_layers.map_rgb(pred)[None], map_grid)
-        if item.get("semantic_indices") is not None:
-            gt = bev_layers.resample_labels(_np(item["semantic_indices"]).astype(np.int64), cfg.head.map.grid, map_grid)
-            bev[BevLayer.MAP_GT] = BevImage(BevLayer.MAP_GT, bev_layers.map_rgb(gt)[None], map_grid)
-            bev[BevLayer.MAP_DIFF] = BevImage(BevLayer.MAP_DIFF, bev_layers.map_diff_rgb(pred, gt)[None], map_grid)
-            iou = map_iou(pred, gt)
-
-    trajs: list[Trajectory] = []
-    if "motion" in out.outputs:
-        mgrid = grids["motion"]
-        preds = out.outputs["motion"]
-        seg, inst = motion_postprocess(preds)
-        seg, inst = _np(seg)[0, :, 0], _np(inst)[0]
-        bev[BevLayer.MOTION_SEGMENTATION] = BevImage(BevLayer.MOTION_SEGMENTATION,
-                                                     bev_layers.segmentation_rgb(seg == 1), mgrid)
-        bev[BevLayer.MOTION_INSTANCES] = BevImage(BevLayer.MOTION_INSTANCES, bev_layers.instances_rgb(inst), mgrid)
-        centre = _np(torch.sigmoid(preds["instance_center"]))[0, :, 0]
-        bev[BevLayer.MOTION_CENTERNESS] = BevImage(BevLayer.MOTION_CENTERNESS, bev_layers.centerness_rgb(centre), mgrid)
-        if "instance_flow" in preds:
-            bev[BevLayer.MOTION_FLOW] = BevImage(BevLayer.MOTION_FLOW,
-                                                 bev_layers.flows_rgb(_np(preds["instance_flow"])[0]), mgrid)
-        trajs = trajectories(inst, mgrid)
-
-    if out.bev_frames is not None:
-        bev[BevLayer.BEV_FEATURE_NORM] = BevImage(BevLayer.BEV_FEATURE_NORM,
-                                                  bev_layers.feature_norm_rgb(_np(out.bev_frames)[0]),
-                                                  cfg.view_transformer.grid)
-
+    norm = None
+    if bev_frames is not None:
+        norm = BevImage(BevLayer.BEV_FEATURE_NORM, bev_layers.feature_norm_rgb(_np(bev_frames)[0]),
+                        cfg.view_transformer.grid)
     front = CAMERA_NAMES.index(PROBE_CAMERA)
-    centre_probe = probe(PROBE_CAMERA, depth[front], geometry[front], bins, (image_size[1] - 1) / 2,
+    centre_probe = probe(PROBE_CAMERA, d[front], geometry[front], bins, (image_size[1] - 1) / 2,
                          (image_size[0] - 1) / 2, image_size, gts[front])
-    ts = meta.get("timestamp", 0.0)
-    return StudioFrame(
+    ts = float(meta.get("timestamp", 0.0))
+    return CameraPart(
         sample_token=str(meta.get("sample_token", "")), scene_token=str(meta.get("scene_token", "")),
         scene_name=context.scene_name, index_in_scene=context.index_in_scene,
-        timestamp=float(ts) / 1e6 if float(ts) > 1e11 else float(ts),
-        cameras=cameras, pred_boxes=pred_boxes, gt_boxes=gt_boxes_of(item),
-        points=lifted_points(geometry, depth, options), bev=bev, trajectories=trajs, map_iou=iou,
-        n_future=cfg.n_future, grids=grids, probe=centre_probe, timings=dict(out.timings),
-        random_weights=random_weights,
-    )
+        timestamp=ts / 1e6 if ts > 1e11 else ts, cameras=cameras, depth=d.astype(np.float32), geometry=geometry,
+        bins=bins, image_size=image_size, points=lifted_points(geometry, d, options), gt_boxes=gt_boxes_of(item),
+        feature_norm=norm, centre_probe=centre_probe, n_future=cfg.n_future, random_weights=random_weights)
+
+
+def part_probe(part: CameraPart, camera: str, u: float, v: float) -> DepthProbe:
+    """The depth distribution at network-input pixel (u, v) of ``camera`` (no model call: the part holds the
+    distributions, the frustum and the GT depth). Raises ``KeyError`` for an unknown camera and
+    :class:`viewers.depth.PixelOutsideImage`."""
+    ci = part.camera_index(camera)
+    return probe(camera, part.depth[ci], part.geometry[ci], part.bins, u, v, part.image_size,
+                 part.cameras[ci].gt_depth)
+
+
+def task_layer(model: BEVerse, task: str, output: Any, grid: BEVGrid, item: Mapping[str, Any]) -> TaskLayer:
+    """Post-process one task's decoder output on ``grid`` into its layer (``item``: GT of the map task)."""
+    t0 = time.perf_counter()
+    cfg = model.cfg
+    layer = TaskLayer(task=task, grid=grid)
+    if task == "3dod":
+        dets = decode_detections(output, replace(cfg.head.det, grid=grid))[0]
+        layer.boxes = Boxes.from_bottom_boxes(_np(dets.boxes), _np(dets.labels), _np(dets.scores))
+        heat = np.max(np.concatenate([_np(torch.sigmoid(g["heatmap"].float()))[0] for g in output]), 0)
+        layer.bev[BevLayer.DET_HEATMAP] = BevImage(BevLayer.DET_HEATMAP, bev_layers.heatmap_rgb(heat)[None], grid)
+    elif task == "map":
+        pred = _np(semantic_indices(output))[0]
+        layer.bev[BevLayer.MAP_PRED] = BevImage(BevLayer.MAP_PRED, bev_layers.map_rgb(pred)[None], grid)
+        if item.get("semantic_indices") is not None:
+            gt = bev_layers.resample_labels(_np(item["semantic_indices"]).astype(np.int64), cfg.head.map.grid, grid)
+            layer.bev[BevLayer.MAP_GT] = BevImage(BevLayer.MAP_GT, bev_layers.map_rgb(gt)[None], grid)
+            layer.bev[BevLayer.MAP_DIFF] = BevImage(BevLayer.MAP_DIFF, bev_layers.map_diff_rgb(pred, gt)[None], grid)
+            layer.map_iou = map_iou(pred, gt)
+    elif task == "motion":
+        seg, inst = motion_postprocess(output)
+        seg, inst = _np(seg)[0, :, 0], _np(inst)[0]
+        layer.bev[BevLayer.MOTION_SEGMENTATION] = BevImage(BevLayer.MOTION_SEGMENTATION,
+                                                           bev_layers.segmentation_rgb(seg == 1), grid)
+        layer.bev[BevLayer.MOTION_INSTANCES] = BevImage(BevLayer.MOTION_INSTANCES, bev_layers.instances_rgb(inst),
+                                                        grid)
+        centre = _np(torch.sigmoid(output["instance_center"].float()))[0, :, 0]
+        layer.bev[BevLayer.MOTION_CENTERNESS] = BevImage(BevLayer.MOTION_CENTERNESS,
+                                                         bev_layers.centerness_rgb(centre), grid)
+        if "instance_flow" in output:
+            layer.bev[BevLayer.MOTION_FLOW] = BevImage(BevLayer.MOTION_FLOW,
+                                                       bev_layers.flows_rgb(_np(output["instance_flow"].float())[0]),
+                                                       grid)
+        layer.trajectories = trajectories(inst, grid)
+    else:
+        raise ValueError(f"unknown task {task!r}")
+    layer.build_s = time.perf_counter() - t0
+    return layer
+
+
+def compose_frame(part: CameraPart, layers: Mapping[str, TaskLayer], timings: Mapping[str, float] | None = None,
+                  counters: Mapping[str, object] | None = None) -> StudioFrame:
+    """A :class:`StudioFrame` of a camera part and task layers (no copies: references to the pieces)."""
+    bev: dict[BevLayer, BevImage] = {}
+    for layer in layers.values():
+        bev.update(layer.bev)
+    if part.feature_norm is not None:
+        bev[BevLayer.BEV_FEATURE_NORM] = part.feature_norm
+    det = layers.get("3dod")
+    motion = layers.get("motion")
+    maps = layers.get("map")
+    return StudioFrame(
+        sample_token=part.sample_token, scene_token=part.scene_token, scene_name=part.scene_name,
+        index_in_scene=part.index_in_scene, timestamp=part.timestamp, cameras=part.cameras,
+        pred_boxes=det.boxes if det is not None and det.boxes is not None else Boxes.empty(),
+        gt_boxes=part.gt_boxes, points=part.points, bev=bev,
+        trajectories=motion.trajectories if motion is not None else [],
+        map_iou=maps.map_iou if maps is not None else None, n_future=part.n_future,
+        grids={t: l.grid for t, l in layers.items()}, probe=part.centre_probe, timings=dict(timings or {}),
+        counters=dict(counters or {}), random_weights=part.random_weights, part=part, layers=dict(layers))
+
+
+def build_frame(model: BEVerse, item: Mapping[str, Any], out: StageOutputs, context: SampleContext = SampleContext(),
+                options: FrameOptions = FrameOptions(), random_weights: bool = False) -> StudioFrame:
+    """Everything the viewers draw for one keyframe at once (see the module docstring for the inputs)."""
+    part = camera_part(model, item, out.depth, out.bev_frames, context, options, random_weights)
+    layers = {task: task_layer(model, task, output, out.grids[task], item) for task, output in out.outputs.items()}
+    return compose_frame(part, layers, out.timings)
