@@ -33,8 +33,8 @@ import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset, Subset
 from tqdm import tqdm
 
-from beverse.checkpoint import load_checkpoint
 from beverse.config import BEVerseConfig, get_config
+from beverse.loading import add_runtime_arguments, load_model
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_CHECKPOINT = REPO_ROOT / "sample_data" / "checkpoints" / "nano.pth"
@@ -75,6 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--workers", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_runtime_arguments(parser)
 
 
 def resolve_version(dataroot: str | Path, version: str | None = None) -> str:
@@ -314,17 +315,15 @@ def format_metrics(metrics: Mapping[str, Mapping[str, float | None]]) -> str:
 
 def main(args: argparse.Namespace) -> int:
     from beverse.data.dataset import BEVerseDataset
-    from beverse.model.beverse import BEVerse
 
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = get_config(args.config)
     checkpoint = Path(args.checkpoint) if args.checkpoint else default_checkpoint(args.config)
     version = resolve_version(args.dataroot, args.version)
-    model = BEVerse(cfg)
-    report = load_checkpoint(model, checkpoint, strict=True)
-    print(f"loaded {report.loaded} tensors from {checkpoint}", file=sys.stderr)
-    model.to(torch.device("cuda" if torch.cuda.is_available() else "cpu"))
+    loaded = load_model(cfg, checkpoint, device=args.device, precision=args.precision)
+    model = loaded.model
+    print(f"loaded {checkpoint} on {loaded.device} ({loaded.precision.value})", file=sys.stderr)
     dataset = BEVerseDataset(args.dataroot, version, cfg, args.split, train=False)
     evaluate(cfg, model, dataset, args.out, batch_size=args.batch_size, workers=args.workers, limit=args.limit)
     return 0

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import argparse
 
-from beverse.checkpoint import export_weights, load_checkpoint
-from beverse.config import get_config
+from beverse.checkpoint import export_weights
+from beverse.loading import load_model
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,9 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from beverse.model.beverse import BEVerse
-
     size = export_weights(args.checkpoint, args.out, {"config": args.config, "note": args.note}, half=not args.fp32)
-    report = load_checkpoint(BEVerse(get_config(args.config)), args.out, strict=True)
-    print(f"{args.out}: {size / 1e6:.1f} MB, {report.loaded} tensors, loads strictly into {args.config}")
+    model = load_model(args.config, args.out, device="cpu", fuse=False).model  # strict: raises if it does not fit
+    print(f"{args.out}: {size / 1e6:.1f} MB, {len(model.state_dict())} tensors, loads strictly into {args.config}")
     return 0

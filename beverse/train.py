@@ -1,4 +1,4 @@
-"""``beverse train``: the BEVerse training recipe (spec 6, 7.2, 11).
+"""``beverse train``: the BEVerse training recipe (docs/PAPER_TO_CODE.md §6, §7.2, §11).
 
 AdamW (weight decay 0.01), gradient clipping (L2 norm 35), the one-cycle lr / beta1 schedule of
 :mod:`beverse.schedule` applied per iteration, the task-weighted losses of :mod:`beverse.losses`, motion labels
@@ -37,6 +37,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from tqdm import tqdm
 
 from beverse.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from beverse.loading import Precision, add_runtime_arguments, load_model, resolve_device, resolve_precision
 from beverse.config import CLASS_NAMES, BEVerseConfig, ResNetConfig, SwinConfig, get_config
 from beverse.losses import (TASK_DET, TASK_MAP, TASK_MOTION, depth_loss, det_loss, det_targets, map_loss,
                             motion_loss, scale_task_losses)
@@ -44,7 +45,7 @@ from beverse.model.beverse import BEVerse
 from beverse.schedule import OneCycleScheduler
 
 # ---------------------------------------------------------------------------------------------------------------
-# Recipe constants (spec 1.2 / 11)
+# Recipe constants (docs/PAPER_TO_CODE.md §1.2 / §11)
 # ---------------------------------------------------------------------------------------------------------------
 BASE_LR: float = 2e-4
 WEIGHT_DECAY: float = 0.01
@@ -84,7 +85,7 @@ ALL_SCENES = "all"
 
 
 def apply_prior_init(model: BEVerse) -> None:
-    """The init the official configs intend but never apply (spec 11, quirk 20): focal-loss prior bias -2.19 on the
+    """The init the official configs intend but never apply (docs/PAPER_TO_CODE.md §11, docs/QUIRKS.md #20): focal-loss prior bias -2.19 on the
     CenterPoint heatmaps and the motion centerness head. Makes from-scratch training start from sane losses."""
     decoders = model.pts_bbox_head.task_decoders
     with torch.no_grad():
@@ -117,7 +118,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--save-every", type=int, default=0,
                         help="also write OUT/latest.pth every N iterations (0: only at epoch ends and the end)")
     parser.add_argument("--official-init", action="store_true",
-                        help="keep the official effective init (quirk 20: the -2.19 heatmap / centerness priors are "
+                        help="keep the official effective init (docs/QUIRKS.md #20: the -2.19 heatmap / centerness priors are "
                              "never applied upstream); by default they are applied when training from scratch")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
     parser.add_argument("--depth-weight", type=float, default=0.0,
@@ -126,6 +127,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-past-grad", action="store_true",
                         help="encode the past frames' images without autograd (saves ~2/3 of the image "
                              "encoder's backward; the present frame trains it)")
+    add_runtime_arguments(parser)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -165,11 +167,13 @@ def launched_by_torchrun() -> bool:
     return "RANK" in os.environ and "WORLD_SIZE" in os.environ
 
 
-def setup_distributed() -> DistInfo:
-    """Initialise torch.distributed when launched by torchrun (gloo on CPU, nccl on CUDA); pick the device."""
-    cuda = torch.cuda.is_available()
+def setup_distributed(device: str | torch.device = "auto") -> DistInfo:
+    """Initialise torch.distributed when launched by torchrun (gloo on CPU, nccl on CUDA); pick the device
+    (``device`` as :func:`beverse.loading.resolve_device`; under torchrun CUDA rank ``LOCAL_RANK`` unless ``cpu``)."""
+    chosen = resolve_device(device)
+    cuda = chosen.type == "cuda"
     if not launched_by_torchrun():
-        return DistInfo(device=torch.device("cuda" if cuda else "cpu"))
+        return DistInfo(device=chosen)
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
     local_rank = int(os.environ.get("LOCAL_RANK", rank))
     if cuda:
@@ -208,7 +212,7 @@ def _worker_init(worker_id: int) -> None:
 # ---------------------------------------------------------------------------------------------------------------
 def cbgs_indices(sample_classes: Sequence[Sequence[int]], num_classes: int,
                  rng: np.random.Generator) -> list[int]:
-    """CBGS resampling (mmdet3d ``CBGSDataset``, spec 7.2).
+    """CBGS resampling (mmdet3d ``CBGSDataset``, docs/PAPER_TO_CODE.md §7.2).
 
     For each class c, the list of samples containing it is drawn with replacement ``int(n_c * r_c)`` times with
     ``r_c = (1 / num_classes) / (n_c / sum_k n_k)``; the draws of all classes are concatenated. Classes without any
@@ -318,9 +322,20 @@ def to_device(obj: Any, device: torch.device) -> Any:
     return obj
 
 
+def to_float32(obj: Any) -> Any:
+    """Every floating tensor of a (nested) output structure as float32 (autocast outputs are bf16 / fp16)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.float() if obj.is_floating_point() else obj
+    if isinstance(obj, Mapping):
+        return {k: to_float32(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(to_float32(v) for v in obj)
+    return obj
+
+
 def aligned_motion_labels(batch: Mapping[str, Any], cfg: BEVerseConfig, augmented: bool = True
                           ) -> dict[str, torch.Tensor]:
-    """The batch's raw motion labels warped into the present frame (spec 7.6), keyed as in the batch.
+    """The batch's raw motion labels warped into the present frame (docs/PAPER_TO_CODE.md §7.6), keyed as in the batch.
 
     ``augmented``: conjugate by the batch's ``aug_transform`` (training); evaluation targets use the identity.
     """
@@ -335,7 +350,7 @@ def aligned_motion_labels(batch: Mapping[str, Any], cfg: BEVerseConfig, augmente
 
 def future_distribution_inputs(aligned: Mapping[str, torch.Tensor], n_future: int) -> torch.Tensor:
     """``[B, 6 n_future, H, W]``: frames t+1..t+n of [seg, centerness, offset_row, offset_col, flow_row,
-    flow_col] (raw values, 255 included [quirk 15])."""
+    flow_col] (raw values, 255 included [docs/QUIRKS.md #15])."""
     parts = []
     for key in FUTURE_INPUT_KEYS:
         x = aligned[key].float()
@@ -362,20 +377,27 @@ def task_losses(cfg: BEVerseConfig, outputs: Mapping[str, Any], batch: Mapping[s
 
 
 def forward_losses(model: nn.Module, cfg: BEVerseConfig, batch: Mapping[str, Any], device: torch.device,
-                   depth_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                   depth_weight: float = 0.0, precision: Precision = Precision.FP32
+                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """One training forward: align motion labels (on the batch's device before the move), run the model with the
     future labels, compute the task-weighted losses (plus ``depth_weight`` x the auxiliary depth loss on the present
-    frame when the batch has ``gt_depth``). Returns (total loss, every scaled entry)."""
+    frame when the batch has ``gt_depth``). Returns (total loss, every scaled entry).
+
+    ``precision`` bf16 / fp16: the model's forward runs under autocast (parameters stay float32: the optimizer
+    updates fp32 master weights); its outputs are cast to float32 and every loss is computed outside autocast in
+    float32."""
     aligned = aligned_motion_labels(batch, cfg, augmented=True)
     batch = to_device(batch, device)
     aligned = to_device(aligned, device)
     motion_kwargs = None
     if cfg.head.motion is not None and cfg.n_future > 0 and aligned:
         motion_kwargs = {"future_distribution_inputs": future_distribution_inputs(aligned, cfg.n_future)}
-    staged = model(batch, motion_kwargs=motion_kwargs)
-    scaled = scale_task_losses(task_losses(cfg, staged.outputs, batch, aligned), cfg.head)
+    with precision.autocast(device):
+        staged = model(batch, motion_kwargs=motion_kwargs)
+    outputs = to_float32(staged.outputs)
+    scaled = scale_task_losses(task_losses(cfg, outputs, batch, aligned), cfg.head)
     if depth_weight > 0 and GT_DEPTH in batch:
-        scaled["depth.loss_depth"] = depth_weight * depth_loss(staged.depth[:, -1], batch[GT_DEPTH],
+        scaled["depth.loss_depth"] = depth_weight * depth_loss(staged.depth[:, -1].float(), batch[GT_DEPTH],
                                                                cfg.view_transformer.dbound)
     terms = [v.reshape(()) for k, v in scaled.items() if "loss" in k]
     return torch.stack(terms).sum(), scaled
@@ -468,7 +490,8 @@ class Trainer:
     def __init__(self, cfg: BEVerseConfig, args: argparse.Namespace, dataset: Dataset | None = None,
                  collate_fn: Callable[[list[Any]], Any] | None = None, model: BEVerse | None = None) -> None:
         self.cfg, self.args = cfg, args
-        self.info = setup_distributed()
+        self.info = setup_distributed(getattr(args, "device", "auto"))
+        self.precision = resolve_precision(getattr(args, "precision", "fp32"), self.info.device)
         if args.threads:
             torch.set_num_threads(args.threads)
         seed_everything(args.seed, self.info.rank)
@@ -482,7 +505,14 @@ class Trainer:
             raise ValueError("the training set is empty")
         self.total_iters = args.max_iters or args.epochs * self.iters_per_epoch
 
-        module = model if model is not None else BEVerse(cfg)
+        weights_loaded = False
+        if model is not None:
+            module = model
+        elif args.resume:  # the weights come from the checkpoint (strict); optimizer and schedule in resume()
+            module = load_model(cfg, args.resume, device=self.info.device, fuse=False).model.train()
+            weights_loaded = True
+        else:
+            module = BEVerse(cfg)
         if not getattr(args, "official_init", False) and not args.resume:
             apply_prior_init(module)
         if args.swin_imagenet:
@@ -503,7 +533,7 @@ class Trainer:
         self.scheduler = OneCycleScheduler(self.optimizer, self.total_iters)
         self.iteration = 0
         if args.resume:
-            self.resume(args.resume)
+            self.resume(args.resume, weights=not weights_loaded)
 
     # ---- utilities ------------------------------------------------------------------------------------------
     def _print(self, msg: str) -> None:
@@ -535,9 +565,11 @@ class Trainer:
                  "iteration": self.iteration}
         save_checkpoint(self.module, path, meta=meta, extra=extra)
 
-    def resume(self, path: str | os.PathLike) -> None:
-        """Restore model (strict), optimizer, schedule position and iteration from a checkpoint of :meth:`save`."""
-        load_checkpoint(self.module, path, strict=True)
+    def resume(self, path: str | os.PathLike, weights: bool = True) -> None:
+        """Restore model (strict; ``weights=False``: already loaded), optimizer, schedule position and iteration
+        from a checkpoint of :meth:`save`."""
+        if weights:
+            load_checkpoint(self.module, path, strict=True)
         obj = torch.load(path, map_location="cpu", weights_only=True)
         if "optimizer" not in obj or "iteration" not in obj:
             raise CheckpointError(f"{path} has no optimizer / iteration: not a training checkpoint")
@@ -558,7 +590,7 @@ class Trainer:
         self.model.train()
         self.scheduler.step(self.iteration)
         total, scaled = forward_losses(self.model, self.cfg, batch, self.info.device,
-                                       getattr(self.args, "depth_weight", 0.0))
+                                       getattr(self.args, "depth_weight", 0.0), self.precision)
         if not torch.isfinite(total):
             details = ", ".join(f"{k}={float(v):.4g}" for k, v in scaled.items())
             raise FloatingPointError(f"non-finite loss at iteration {self.iteration}: {details}")

@@ -63,30 +63,23 @@ def main(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from beverse.checkpoint import CheckpointError, load_checkpoint
-    from beverse.config import get_config
+    from beverse.checkpoint import CheckpointError
     from beverse.data.dataset import BEVerseDataset
-    from beverse.model.beverse import BEVerse
+    from beverse.loading import load_model
     from viewers.record import write_recording
 
     if args.out.suffix != ".rrd":
         print(f"error: --out {args.out} must end in .rrd", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads or min(torch.get_num_threads(), 2))
-    try:
-        model = BEVerse(get_config(args.config)).eval()
-    except KeyError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     checkpoint = args.checkpoint or (DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None)
     if checkpoint is None:
         print("WARNING: no checkpoint: recording predictions of RANDOM WEIGHTS", file=sys.stderr)
-    else:
-        try:
-            load_checkpoint(model, checkpoint, strict=True)
-        except CheckpointError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+    try:
+        model = load_model(args.config, checkpoint, device="cpu", precision="fp32").model
+    except (KeyError, CheckpointError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:
         dataset = BEVerseDataset(args.dataroot, args.version, model.cfg, split=None, train=False)
     except Exception as exc:

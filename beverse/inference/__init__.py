@@ -1,0 +1,1 @@
+"""Inference-only compilation of a loaded model (imports ``beverse.model``; ``beverse.model`` never imports this)."""
