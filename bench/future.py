@@ -1,6 +1,6 @@
 """``beverse bench future``: one training step of the motion decoder with IterativeFlow vs FIERY future prediction.
 
-The step is what the motion decoder does in training (spec 4.8): present + future distributions (future labels
+The step is what the motion decoder does in training (docs/PAPER_TO_CODE.md §4.8): present + future distributions (future labels
 random), latent sample, future predictor, the four output heads on 1 + n_future states, the project's
 ``motion_loss`` (segmentation, centerness, offset, flow, KL) on random labels, ``backward()`` (input gradient
 included, as when the encoder is trained end to end). No optimizer step.
@@ -9,7 +9,7 @@ Variants (same input, same heads and distributions, only ``future_prediction`` d
 
 * ``iterative_flow``: BEVerse's ResFuturePrediction (1 ConvGRU block, flow warp, detached state).
 * ``fiery``: FIERY's FuturePrediction with FIERY's default 3 ConvGRU blocks, each followed by 3 Bottlenecks
-  (the module BEVerse's paper compares against; its base class is built with 3 blocks, spec quirk 22).
+  (the module BEVerse's paper compares against; its base class is built with 3 blocks, docs/QUIRKS.md #22).
 * ``fiery_1block``: the same with a single block (extra row: isolates the effect of the block count).
 
 Memory: every variant runs in a fresh Python process. ``tracemalloc`` does not see torch's allocator, so the peak is

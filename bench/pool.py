@@ -1,4 +1,4 @@
-"""``beverse bench pool``: BEV pooling (spec 4.3) of the project against two reference formulations.
+"""``beverse bench pool``: BEV pooling (docs/PAPER_TO_CODE.md §4.3) of the project against two reference formulations.
 
 Methods, all summing the same frustum points into the same cells (``[F, C, H = y, W = x]``):
 

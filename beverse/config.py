@@ -1,6 +1,6 @@
 """Typed configuration of BEVerse: plain dataclasses and preset functions (no registry).
 
-Presets (spec section 1): ``tiny``, ``small`` (paper), ``tiny-1f`` / ``small-1f`` (single frame),
+Presets (docs/PAPER_TO_CODE.md §1): ``tiny``, ``small`` (paper), ``tiny-1f`` / ``small-1f`` (single frame),
 ``tiny-det`` / ``tiny-map`` / ``tiny-motion`` (single task, multi-frame), and ``nano``, a CPU demo preset that keeps
 every stage of the paper and the task grids' extents at a size that trains and streams on 2 CPU cores.
 """
@@ -13,17 +13,17 @@ CLASS_NAMES: tuple[str, ...] = (
     "car", "truck", "construction_vehicle", "bus", "trailer",
     "barrier", "motorcycle", "bicycle", "pedestrian", "traffic_cone",
 )
-"""Global detection class order (spec 1.4)."""
+"""Global detection class order (docs/PAPER_TO_CODE.md §1.4)."""
 
 CAMERA_NAMES: tuple[str, ...] = (
     "CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT",
 )
-"""Camera order of the model input (spec 1.2)."""
+"""Camera order of the model input (docs/PAPER_TO_CODE.md §1.2)."""
 
 MAP_CLASSES: tuple[str, ...] = ("background", "divider", "ped_crossing", "boundary")
 
 TASKS: tuple[str, ...] = ("map", "3dod", "motion")
-"""Order in which the multi-task head builds its tasks (spec 4.5)."""
+"""Order in which the multi-task head builds its tasks (docs/PAPER_TO_CODE.md §4.5)."""
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ MOTION_GRID = BEVGrid((-50.0, 50.0, 0.5), (-50.0, 50.0, 0.5))
 
 @dataclass(frozen=True)
 class SwinConfig:
-    """Swin Transformer image backbone (mmcv flavour, spec 4.1)."""
+    """Swin Transformer image backbone (mmcv flavour, docs/PAPER_TO_CODE.md §4.1)."""
 
     embed_dims: int = 96
     depths: tuple[int, ...] = (2, 2, 6, 2)
@@ -105,7 +105,7 @@ class ImageEncoderConfig:
 
 @dataclass(frozen=True)
 class ViewTransformerConfig:
-    """LSS view transformer (spec 4.3)."""
+    """LSS view transformer (docs/PAPER_TO_CODE.md §4.3)."""
 
     dbound: tuple[float, float, float] = (1.0, 60.0, 1.0)
     context_channels: int = 64
@@ -119,7 +119,7 @@ class ViewTransformerConfig:
 
 @dataclass(frozen=True)
 class TemporalConfig:
-    """Spatio-temporal BEV encoder (spec 4.4). ``receptive_field == 1`` means the identity (single frame)."""
+    """Spatio-temporal BEV encoder (docs/PAPER_TO_CODE.md §4.4). ``receptive_field == 1`` means the identity (single frame)."""
 
     receptive_field: int = 3
     input_egopose: bool = True
@@ -128,7 +128,7 @@ class TemporalConfig:
 
 @dataclass(frozen=True)
 class TaskEncoderConfig:
-    """BevEncode task encoder (spec 4.5): 3 stages of Basic blocks, lssfpn-style upsampling."""
+    """BevEncode task encoder (docs/PAPER_TO_CODE.md §4.5): 3 stages of Basic blocks, lssfpn-style upsampling."""
 
     stage_channels: tuple[int, int, int] = (128, 256, 512)
     blocks: tuple[int, int, int] = (2, 2, 2)
@@ -137,7 +137,7 @@ class TaskEncoderConfig:
 
 @dataclass(frozen=True)
 class DetHeadConfig:
-    """CenterPoint head (spec 1.4, 4.6, 8.1)."""
+    """CenterPoint head (docs/PAPER_TO_CODE.md §1.4, §4.6, §8.1)."""
 
     grid: BEVGrid = DET_GRID
     share_conv_channels: int = 64
@@ -154,7 +154,7 @@ class DetHeadConfig:
 
 @dataclass(frozen=True)
 class MapHeadConfig:
-    """Semantic map head (spec 1.5, 4.7)."""
+    """Semantic map head (docs/PAPER_TO_CODE.md §1.5, §4.7)."""
 
     grid: BEVGrid = MAP_GRID
     num_classes: int = 4
@@ -164,7 +164,7 @@ class MapHeadConfig:
 
 @dataclass(frozen=True)
 class MotionHeadConfig:
-    """Future instance motion head (spec 1.6, 4.8).
+    """Future instance motion head (docs/PAPER_TO_CODE.md §1.6, §4.8).
 
     ``future_predictor``: ``"iterative_flow"`` (BEVerse) or ``"fiery"`` (FIERY's ConvGRU future prediction, for the
     ablation). ``n_future == 0`` gives the single-frame MotionHead (segmentation, centre, offset only).

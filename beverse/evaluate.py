@@ -1,4 +1,4 @@
-"""``beverse eval``: inference over a dataset and the three metrics of spec 9.
+"""``beverse eval``: inference over a dataset and the three metrics of docs/PAPER_TO_CODE.md §9.
 
 * detection: decoded boxes (``beverse.postprocess.detection``) formatted as a nuScenes submission
   (``OUT/results_nusc.json``) and scored by the official devkit ``DetectionEval`` (``beverse.metrics.detection``);

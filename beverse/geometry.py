@@ -1,6 +1,6 @@
 """Geometry shared by the model, the labels and the viewers.
 
-Conventions (spec section 2):
+Conventions (docs/PAPER_TO_CODE.md §2):
 * ego / BEV frame: x forward, y left, z up, metres.
 * BEV tensors are laid out ``[..., H = y cells, W = x cells]``; row 0 is the most negative y, col 0 the most
   negative x.
@@ -63,7 +63,7 @@ def invert_rigid(mat: torch.Tensor) -> torch.Tensor:
 def _warp_grid_axes(grid: BEVGrid, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """Metric coordinates of the warp operator's output pixels.
 
-    [quirk 1] ``linspace(first cell centre, upper bound, n)`` rather than up to the last cell centre, exactly as the
+    [docs/QUIRKS.md #1] ``linspace(first cell centre, upper bound, n)`` rather than up to the last cell centre, exactly as the
     official FeatureWarper; returns (gx [W], gy [H]).
     """
     gx = torch.linspace(grid.bx[0], grid.xbound[1], grid.nx[0], dtype=dtype, device=device)
@@ -81,7 +81,7 @@ def warp_bev(x: torch.Tensor, transform: torch.Tensor, grid: BEVGrid, mode: str 
         mode: ``"bilinear"`` for features, ``"nearest"`` for labels.
 
     Returns ``[B, C, H, W]`` in the target frame; outside the source map is zero.
-    [quirk 1] even an identity transform resamples with a ~0.5-pixel shift at the low end.
+    [docs/QUIRKS.md #1] even an identity transform resamples with a ~0.5-pixel shift at the low end.
     """
     b, _, h, w = x.shape
     gx, gy = _warp_grid_axes(grid, torch.float32, x.device)
@@ -98,7 +98,7 @@ def warp_bev(x: torch.Tensor, transform: torch.Tensor, grid: BEVGrid, mode: str 
 def make_frustum(image_size: tuple[int, int], downsample: int, dbound: tuple[float, float, float]) -> torch.Tensor:
     """LSS frustum ``[D, fH, fW, 3]`` of (u, v, d) in network-input pixels and metres.
 
-    [quirk 6] u = linspace(0, W-1, W/ds), v = linspace(0, H-1, H/ds): not the stride cell centres.
+    [docs/QUIRKS.md #6] u = linspace(0, W-1, W/ds), v = linspace(0, H-1, H/ds): not the stride cell centres.
     """
     h, w = image_size
     fh, fw = h // downsample, w // downsample

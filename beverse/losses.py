@@ -1,10 +1,10 @@
-"""Training losses of BEVerse (spec section 6): CenterPoint detection, semantic map, future instance motion.
+"""Training losses of BEVerse (docs/PAPER_TO_CODE.md §6): CenterPoint detection, semantic map, future instance motion.
 
 Every loss function returns a ``dict[str, Tensor]`` whose keys contain ``"loss"``; :func:`total_loss` applies the
-task weights and sums every such key (the mmdet convention, spec 6).
+task weights and sums every such key (the mmdet convention, docs/PAPER_TO_CODE.md §6).
 
 Frames: detection targets live on the detection grid ``DetHeadConfig.grid`` (rows = y, cols = x, ego frame);
-motion labels are already aligned to the present ego frame (spec 7.6).
+motion labels are already aligned to the present ego frame (docs/PAPER_TO_CODE.md §7.6).
 """
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ __all__ = [
 ]
 
 # ---------------------------------------------------------------------------------------------------------------
-# Constants that config.py does not carry (module-level defaults, spec 1.4 / 1.6 / 6).
+# Constants that config.py does not carry (module-level defaults, docs/PAPER_TO_CODE.md §1.4 / §1.6 / §6).
 # ---------------------------------------------------------------------------------------------------------------
 SIGMOID_CLAMP: float = 1e-4
 """Clamp of the heatmap / centerness sigmoid: [1e-4, 1 - 1e-4]."""
@@ -163,7 +163,7 @@ def _sample_targets(boxes: torch.Tensor, labels: torch.Tensor, cfg: DetHeadConfi
     # Continuous centre cell coordinates in float32 (as the official float32 tensor arithmetic).
     cx_all = (boxes[:, 0] - x_lo) / step_x
     cy_all = (boxes[:, 1] - y_lo) / step_y
-    # [quirk] integer cell by truncation toward zero, so coordinates in (-1, 0) land in cell 0.
+    # [docs/QUIRKS.md #12] integer cell by truncation toward zero, so coordinates in (-1, 0) land in cell 0.
     col_all = cx_all.to(torch.int32)
     row_all = cy_all.to(torch.int32)
     heatmaps, annos, inds, masks = [], [], [], []
@@ -201,7 +201,7 @@ def _sample_targets(boxes: torch.Tensor, labels: torch.Tensor, cfg: DetHeadConfi
 
 def det_targets(gt_boxes: Sequence[torch.Tensor], gt_labels: Sequence[torch.Tensor],
                 cfg: DetHeadConfig) -> CenterPointTargets:
-    """CenterPoint targets (spec 6.1) for a batch.
+    """CenterPoint targets (docs/PAPER_TO_CODE.md §6.1) for a batch.
 
     Args:
         gt_boxes: per sample ``[n, 9]`` (x, y, z_bottom, x_size, y_size, z_size, yaw, vx, vy), ego frame.
@@ -220,7 +220,7 @@ def det_targets(gt_boxes: Sequence[torch.Tensor], gt_labels: Sequence[torch.Tens
 
 def det_loss(preds: Sequence[Mapping[str, torch.Tensor]], targets: CenterPointTargets,
              cfg: DetHeadConfig) -> dict[str, torch.Tensor]:
-    """CenterPoint losses (spec 6.1), one heatmap and one box loss per task group.
+    """CenterPoint losses (docs/PAPER_TO_CODE.md §6.1), one heatmap and one box loss per task group.
 
     Args:
         preds: per group dict with reg ``[B,2,H,W]``, height ``[B,1,H,W]``, dim ``[B,3,H,W]`` (log sizes),
@@ -257,7 +257,7 @@ def det_loss(preds: Sequence[Mapping[str, torch.Tensor]], targets: CenterPointTa
 # Semantic map
 # ---------------------------------------------------------------------------------------------------------------
 def map_loss(logits: torch.Tensor, semantic_indices: torch.Tensor, cfg: MapHeadConfig) -> dict[str, torch.Tensor]:
-    """Class-weighted cross-entropy averaged over *all* pixels (spec 6.2).
+    """Class-weighted cross-entropy averaged over *all* pixels (docs/PAPER_TO_CODE.md §6.2).
 
     Args:
         logits: ``[B, C, H, W]`` on the map grid; semantic_indices: ``[B, H, W]`` long class ids.
@@ -273,7 +273,7 @@ def map_loss(logits: torch.Tensor, semantic_indices: torch.Tensor, cfg: MapHeadC
 # Motion
 # ---------------------------------------------------------------------------------------------------------------
 def motion_frame_masks(img_is_valid: torch.Tensor, n_frames: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """'past_valid' masks (spec 6.3).
+    """'past_valid' masks (docs/PAPER_TO_CODE.md §6.3).
 
     Args:
         img_is_valid: ``[B, R + n_frames - 1]`` bool, past..present..future (R = receptive field).
@@ -340,7 +340,7 @@ def _motion_vector_loss(pred: torch.Tensor, target: torch.Tensor, frame_mask: to
 
 
 def _kl_loss(preds: Mapping[str, torch.Tensor], sample_mask: torch.Tensor) -> torch.Tensor:
-    """KL(future || present) of diagonal Gaussians with log std-devs, summed over channels (spec 6.3)."""
+    """KL(future || present) of diagonal Gaussians with log std-devs, summed over channels (docs/PAPER_TO_CODE.md §6.3)."""
     mu_p, ls_p = preds[PRESENT_MU], preds[PRESENT_LOG_SIGMA]
     mu_f, ls_f = preds[FUTURE_MU], preds[FUTURE_LOG_SIGMA]
     kl = ls_p - ls_f - 0.5 + (torch.exp(2 * ls_f) + (mu_f - mu_p) ** 2) / (2 * torch.exp(2 * ls_p))
@@ -354,13 +354,13 @@ def _kl_loss(preds: Mapping[str, torch.Tensor], sample_mask: torch.Tensor) -> to
 def motion_loss(preds: Mapping[str, torch.Tensor], labels: Mapping[str, torch.Tensor],
                 future_egomotions: torch.Tensor | None, img_is_valid: torch.Tensor,
                 cfg: MotionHeadConfig) -> dict[str, torch.Tensor]:
-    """Motion losses (spec 6.3 / 6.4), each already multiplied by its loss weight.
+    """Motion losses (docs/PAPER_TO_CODE.md §6.3 / §6.4), each already multiplied by its loss weight.
 
     Args:
         preds: segmentation ``[B,T,2,H,W]``, instance_center ``[B,T,1,H,W]`` (logits), instance_offset
             ``[B,T,2,H,W]``, optional instance_flow ``[B,T,2,H,W]`` and, in training, present/future mu and
             log_sigma ``[B,L,h,w]``.
-        labels: present-frame-aligned labels (spec 7.6): segmentation ``[B,T,H,W]`` (0/1/255), centerness
+        labels: present-frame-aligned labels (docs/PAPER_TO_CODE.md §7.6): segmentation ``[B,T,H,W]`` (0/1/255), centerness
             ``[B,T,1,H,W]``, offset ``[B,T,2,H,W]``, flow ``[B,T,2,H,W]`` (255 = ignore).
         future_egomotions: ``[B, R+T-1, 6]``; not used (labels arrive already aligned), kept for signature parity.
         img_is_valid: ``[B, R+T-1]`` bool.

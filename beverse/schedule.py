@@ -1,4 +1,4 @@
-"""One-cycle learning-rate and beta1 schedule (mmcv "cyclic" policy with one cycle, spec 11).
+"""One-cycle learning-rate and beta1 schedule (mmcv "cyclic" policy with one cycle, docs/PAPER_TO_CODE.md §11).
 
 Per iteration ``i`` of ``total`` (0-based, the value used *for* iteration ``i``):
 

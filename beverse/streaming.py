@@ -1,4 +1,4 @@
-"""The streamed forward (spec 7.2): BEVerse over a sequence of keyframes with each input frame's BEV cached.
+"""The streamed forward (docs/PAPER_TO_CODE.md §7.2): BEVerse over a sequence of keyframes with each input frame's BEV cached.
 
 The S input frames of a keyframe are keyframes t-S+1 .. t of its scene. Each frame's BEV depends only on that
 frame's own 6 images and calibration (image-view encoder -> lift -> splat, in that frame's own ego frame), so it is

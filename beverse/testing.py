@@ -15,7 +15,7 @@ def nuscenes_like_rig(image_size: tuple[int, int], stored_size: tuple[int, int] 
     """Calibration of 6 cameras ``[N, ...]`` and the test-time image transform from ``stored_size`` (H, W).
 
     Intrinsics: nuScenes' 1266 px focal length scaled to the stored width; cameras 1.5 m above ground.
-    post_rot / post_trans: resize by ``max(fH/h, fW/w) + 0.04`` then a bottom / centre crop (spec 7.3).
+    post_rot / post_trans: resize by ``max(fH/h, fW/w) + 0.04`` then a bottom / centre crop (docs/PAPER_TO_CODE.md §7.3).
     """
     fh, fw = image_size
     h, w = stored_size

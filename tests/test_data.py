@@ -557,7 +557,7 @@ def test_align_motion_labels_moves_future_into_present(present_item):
         # in the present frame the car is at x = 10.1 + 2.5 f: 5 px per frame
         assert cols.mean() == pytest.approx(120 + 5 * f, abs=0.01)
         assert rows.min() == 99 and rows.max() == 103
-    # [quirk] out-of-view becomes 0 (frame 4 is shifted by ~16 px: its first columns come from outside), while
+    # [docs/QUIRKS.md #14] out-of-view becomes 0 (frame 4 is shifted by ~16 px: its first columns come from outside), while
     # in-view background keeps the ignore value 255
     assert (aligned["instance_offset"][0, 4, :, :, :10] == 0).all()
     assert (aligned["instance_offset"][0, 4, :, 100, 100] == 255).all()

@@ -22,7 +22,7 @@ SAMPLE_DATA = Path(__file__).resolve().parents[1] / "sample_data"
 
 def test_cell_pixels_follow_the_frustum_linspace():
     rows, cols = feature_cell_pixels((128, 352), 16)
-    # spec quirk 6: u_j = j (W - 1) / (fW - 1), v_i = i (H - 1) / (fH - 1), rounded to the nearest pixel
+    # docs/QUIRKS.md #6: u_j = j (W - 1) / (fW - 1), v_i = i (H - 1) / (fH - 1), rounded to the nearest pixel
     assert rows.tolist() == [round(i * 127 / 7) for i in range(8)]
     assert cols.tolist() == [round(j * 351 / 21) for j in range(22)]
     net = np.arange(128 * 352, dtype=np.float32).reshape(128, 352)

@@ -119,7 +119,7 @@ def test_temporal_model_any_length_invalid_frames_and_egopose(frames):
     x = torch.randn(2, frames, 16, *grid.shape)
     ego = torch.randn(2, frames, 6) * 0.2
     valid = torch.ones(2, frames, dtype=torch.bool)
-    valid[1, 0] = False  # quirk 4 fill on the second sample
+    valid[1, 0] = False  # docs/QUIRKS.md #4 fill on the second sample
     ref, out = both(lambda: model(x, ego, valid))
     assert_same(out, ref)
     assert out.shape == (2, 16, *grid.shape)

@@ -1,4 +1,4 @@
-"""Geometry: pose vectors, the warp operator quirk, the frustum quirk (spec 2, 4.3, 4.4, 14.3, 14.6, 13)."""
+"""Geometry: pose vectors, the warp operator quirk, the frustum quirk (docs/PAPER_TO_CODE.md §2, §4.3, §4.4, §14.3, §14.6, §13)."""
 import math
 
 import torch
@@ -42,7 +42,7 @@ def _ramp(grid, axis):
 
 
 def test_identity_warp_quirk_det_grid():
-    """[quirk 1] identity warp samples source col 0.496 + 0.99609 j on the det grid (spec 14.3)."""
+    """[docs/QUIRKS.md #1] identity warp samples source col 0.496 + 0.99609 j on the det grid (docs/PAPER_TO_CODE.md §14.3)."""
     out = warp_bev(_ramp(DET_GRID, "x"), torch.eye(4).unsqueeze(0), DET_GRID)
     j = torch.arange(128, dtype=torch.float32)
     assert torch.allclose(out[0, 0, 5], 0.496 + 0.99609 * j, atol=2e-3)
@@ -68,7 +68,7 @@ def test_warp_translation_moves_content_against_motion():
 
 
 def test_frustum_quirk_values():
-    """[quirk 6] linspace pixel coordinates; spec 13 check values for Tiny and Small."""
+    """[docs/QUIRKS.md #6] linspace pixel coordinates; docs/PAPER_TO_CODE.md §13 check values for Tiny and Small."""
     f = make_frustum((256, 704), 16, (1.0, 60.0, 1.0))
     assert f.shape == (59, 16, 44, 3)
     assert torch.allclose(f[0, 0, 1], torch.tensor([16.3488, 0.0, 1.0]), atol=1e-4)

@@ -1,4 +1,4 @@
-"""Grid sampler (BevFeatureSlicer): spec 14.4 grids, identity for the det grid, exact bilinear resampling."""
+"""Grid sampler (BevFeatureSlicer): docs/PAPER_TO_CODE.md §14.4 grids, identity for the det grid, exact bilinear resampling."""
 import torch
 
 from beverse.config import DET_GRID, MAP_GRID, MOTION_GRID, BEVGrid

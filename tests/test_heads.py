@@ -1,4 +1,4 @@
-"""Tests of the task encoder (BevEncode) and the detection / map / motion decoders (spec 4.5-4.8, 5.2, 5.3)."""
+"""Tests of the task encoder (BevEncode) and the detection / map / motion decoders (docs/PAPER_TO_CODE.md §4.5-§4.8, §5.2, §5.3)."""
 from __future__ import annotations
 
 import dataclasses
@@ -97,7 +97,7 @@ def test_single_frame_motion_head_has_only_three_heads() -> None:
     keys = list(head.state_dict())
     assert {k.split(".")[1] for k in keys} == {"segmentation", "instance_center", "instance_offset"}
     assert not any(("flow" in k) or ("distribution" in k) or ("future" in k) for k in keys)
-    # 3 x 590.9k; consistent with the single-frame multi-task total of spec 5.3 (95,988,676)
+    # 3 x 590.9k; consistent with the single-frame multi-task total of docs/PAPER_TO_CODE.md §5.3 (95,988,676)
     assert n_params(head) == 590_850 + 590_593 + 590_850
     assert 102_454_877 - 98_473 - 8_140_021 + n_params(head) == 95_988_676
 
@@ -150,7 +150,7 @@ def test_center_head_shapes_nano() -> None:
 def test_center_head_init_and_heatmap_bias() -> None:
     cfg = dataclasses.replace(DetHeadConfig(), share_conv_channels=8, head_conv=8)
     head = CenterHead(16, cfg)
-    # official effective init = PyTorch default (bias uniform in +-1/sqrt(fan_in)), not -2.19 (quirk 20)
+    # official effective init = PyTorch default (bias uniform in +-1/sqrt(fan_in)), not -2.19 (docs/QUIRKS.md #20)
     assert all(h.heatmap[1].bias.abs().max() <= 1 / (8 * 9) ** 0.5 for h in head.task_heads)
     head.init_heatmap_bias()
     assert all(torch.all(h.heatmap[1].bias == -2.19) for h in head.task_heads)
@@ -293,7 +293,7 @@ def test_flow_warp_hand_check() -> None:
 
 
 def test_res_future_prediction_step_matches_spec_formula() -> None:
-    """One step by hand: flow from [Z, s]; GRU input [warped s, Z]; GRU hidden = unwarped s (quirk 9)."""
+    """One step by hand: flow from [Z, s]; GRU input [warped s, Z]; GRU hidden = unwarped s (docs/QUIRKS.md #9)."""
     torch.manual_seed(4)
     c, lat = 6, 3
     pred = ResFuturePrediction(c, lat, n_future=1).eval()

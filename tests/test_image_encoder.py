@@ -1,4 +1,4 @@
-"""Image-view encoder: Swin (spec 4.1), ResNet (CPU presets), FPN_LSS (4.2), key templates (5.2), counts (5.3)."""
+"""Image-view encoder: Swin (docs/PAPER_TO_CODE.md §4.1), ResNet (CPU presets), FPN_LSS (§4.2), key templates (§5.2), counts (§5.3)."""
 from __future__ import annotations
 
 from pathlib import Path

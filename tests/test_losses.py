@@ -75,7 +75,7 @@ def test_det_targets_groups_truncation_and_non_square_grid():
     cfg = DetHeadConfig(grid=BEVGrid((-10.0, 10.0, 1.0), (-5.0, 5.0, 1.0)))  # H = 10, W = 20
     boxes = torch.tensor([
         [3.2, -2.7, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0],  # trailer: cx 13.2, cy 2.3 -> idx 2*20+13
-        [-10.3, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0],  # bus: cx -0.3 truncates to col 0 [quirk]
+        [-10.3, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0],  # bus: cx -0.3 truncates to col 0 [docs/QUIRKS.md #12]
         [-11.5, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0],  # bus: cx -1.5 -> col -1, skipped
         [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0],  # bus with zero size: skipped
     ])

@@ -66,7 +66,7 @@ def test_info_keys_cli_format():
 
 
 def test_tiny_stage_shapes_full_size_on_meta():
-    """Spec 14.2 shapes for a Tiny forward with B = 1 (meta device: shapes without the 60 s of compute)."""
+    """docs/PAPER_TO_CODE.md §14.2 shapes for a Tiny forward with B = 1 (meta device: shapes without the 60 s of compute)."""
     m = meta_model("tiny").eval()
     with torch.device("meta"):
         b = random_batch(get_config("tiny"), device="meta")

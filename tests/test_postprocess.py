@@ -336,7 +336,7 @@ def test_hungarian_consistency_moving_square():
 def test_hungarian_empty_frame_quirk():
     raw = _square(3, 6, 6, {0: [(1, 0, 0, 2), (2, 3, 3, 2)], 2: [(1, 3, 3, 2)]})
     out = make_temporally_consistent(raw, torch.zeros(3, 2, 6, 6))
-    # frame 1 is empty: frame 2 keeps raw id 1 although it is the object that had id 2 [quirk 11]
+    # frame 1 is empty: frame 2 keeps raw id 1 although it is the object that had id 2 [docs/QUIRKS.md #11]
     assert int(out[2, 3, 3]) == 1 and int(out[1].max()) == 0
 
 

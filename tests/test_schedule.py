@@ -1,4 +1,4 @@
-"""One-cycle lr / beta1 schedule (spec 11) against hand-computed values."""
+"""One-cycle lr / beta1 schedule (docs/PAPER_TO_CODE.md §11) against hand-computed values."""
 import math
 
 import pytest

@@ -24,7 +24,7 @@ def test_causal_conv_does_not_look_ahead():
 
 
 def test_alignment_uses_official_composition_order():
-    """[quirk 2] frame 0 is warped with F_0 @ F_1 (not F_1 @ F_0)."""
+    """[docs/QUIRKS.md #2] frame 0 is warped with F_0 @ F_1 (not F_1 @ F_0)."""
     torch.manual_seed(1)
     x = torch.randn(1, 3, 2, 128, 128)
     ego = torch.zeros(1, 7, 6)
@@ -39,7 +39,7 @@ def test_alignment_uses_official_composition_order():
 
 
 def test_invalid_fill_quirk():
-    """[quirk 4] frames 0..v are overwritten with frame v+1, v = first invalid index."""
+    """[docs/QUIRKS.md #4] frames 0..v are overwritten with frame v+1, v = first invalid index."""
     x = torch.arange(3.0).view(1, 3, 1, 1, 1).repeat(3, 1, 1, 2, 2)
     valid = torch.tensor([[True, True, True], [False, True, True], [False, False, True]])
     y = fill_invalid_past(x, valid)

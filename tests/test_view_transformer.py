@@ -34,7 +34,7 @@ def test_geometry_undoes_image_augmentation():
 
 
 def test_voxel_truncation_quirk():
-    """[quirk 5] truncation toward zero: x in (-52.0, -51.2) still lands in cell 0; z in (-30, 10) is kept."""
+    """[docs/QUIRKS.md #5] truncation toward zero: x in (-52.0, -51.2) still lands in cell 0; z in (-30, 10) is kept."""
     pts = torch.tensor([[-51.9, 0.1, 0.0], [-52.1, 0.1, 0.0], [51.1, 51.1, -29.0], [0.0, 0.0, 10.5], [-51.2, -51.2, 0]])
     r = voxel_ranks(pts, DET_GRID)
     assert r[0] == 64 * 128 + 0

@@ -26,7 +26,7 @@ from viewers.frame import BevLayer
 
 
 def test_box_corners_clockwise_yaw():
-    """x_size edge along (cos yaw, -sin yaw) (spec section 2)."""
+    """x_size edge along (cos yaw, -sin yaw) (docs/PAPER_TO_CODE.md §2)."""
     c = box_corners(np.zeros((1, 3)), np.array([[4.0, 2.0, 1.0]]), np.array([math.pi / 2]))[0]
     edge = c[1] - c[0]  # bottom face, along the box x axis
     assert np.allclose(edge, [0.0, -4.0, 0.0], atol=1e-5)

@@ -1,7 +1,7 @@
 """Depth distributions of the view transformer: summaries per pixel, the probe at one pixel, GT depth images.
 
 The depth net predicts, per feature cell ``(i, j)`` of a ``[fH, fW]`` map, a distribution over D bins. The LSS
-frustum places cell ``j`` at network-input column ``u_j = j (W - 1) / (fW - 1)`` (spec quirk 6) and row ``i`` at
+frustum places cell ``j`` at network-input column ``u_j = j (W - 1) / (fW - 1)`` (docs/QUIRKS.md #6) and row ``i`` at
 ``v_i = i (H - 1) / (fH - 1)``; a pixel is probed at its nearest cell.
 """
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Frames: everything 3D is in the ego frame of the present keyframe (x forward, y left, z up, metres). BEV images are
 in tensor layout ``[H = y cells, W = x cells]`` (row 0 = most negative y, col 0 = most negative x).
-Box yaw follows the clockwise convention of the spec (section 2): the ``x_size`` edge points along
+Box yaw follows the clockwise convention of docs/PAPER_TO_CODE.md §2: the ``x_size`` edge points along
 ``(cos yaw, -sin yaw)``.
 """
 from __future__ import annotations

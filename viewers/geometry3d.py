@@ -1,6 +1,6 @@
 """Small numpy geometry for drawing: box corners and edges, yaw quaternions, camera projection, BEV cell centres.
 
-Ego frame: x forward, y left, z up. Box yaw is the spec's clockwise convention: a box with yaw ``a`` has its
+Ego frame: x forward, y left, z up. Box yaw is the clockwise convention of docs/PAPER_TO_CODE.md §2: a box with yaw ``a`` has its
 ``x_size`` edge along ``(cos a, -sin a)``, i.e. its heading in the usual counter-clockwise sense is ``-a``.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Image-view and BEV augmentation (spec 7.3, 7.4) and the box/point transforms they rely on.
+"""Image-view and BEV augmentation (docs/PAPER_TO_CODE.md §7.3, §7.4) and the box/point transforms they rely on.
 
 Image view. An :class:`ImageAug` is resize -> crop -> horizontal flip -> rotation (PIL, in that order). Its 2D
 transform maps a pixel of the *stored* image to the augmented network-input pixel, ``p' = P p + b`` (continuous
@@ -10,16 +10,16 @@ pixel coordinates, pixel i covering [i, i+1)); ``post_rot`` = P embedded in a 3x
   crop (32, 176, 736, 432), post_rot 0.48 I, post_tran (-32, -176).
 * train: ``r ~ U(resize_lim)``, crop_h = max(0, newH - fH), crop_w = int(U(0, max(0, newW - fW))), flip p = 0.5,
   rotation ~ U(-5.4, 5.4) degrees (counter-clockwise on screen). The crop may exceed the image (black padding)
-  [quirk 25]. ``resize_lim`` is a factor on the stored image: the Tiny/Small presets' ranges are the official ones
+  [docs/QUIRKS.md #25]. ``resize_lim`` is a factor on the stored image: the Tiny/Small presets' ranges are the official ones
   for 1600 x 900 images; presets made for smaller stored images (``nano``: 704 x 396) carry their own range.
 
-BEV. A :class:`BevAug` is rotation theta -> scale s -> translation (zero) -> flips (spec 7.4). In row-vector form
+BEV. A :class:`BevAug` is rotation theta -> scale s -> translation (zero) -> flips (docs/PAPER_TO_CODE.md §7.4). In row-vector form
 points become ``p Q`` with Q = [[cos, -sin, 0], [sin, cos, 0], [0, 0, 1]] (i.e. they rotate by -theta), then times
 s, then y -> -y (horizontal flip) and/or x -> -x (vertical flip). ``bev_aug_matrix`` gives the 4x4
 ``A = Flip @ [[s Q^T, t], [0, 1]]`` acting on column vectors; camera extrinsics become ``A @ [rot | tran]``.
 
 Boxes are 9-vectors (x, y, z_bottom, x_size, y_size, z_size, yaw, vx, vy) with the clockwise-yaw convention of
-spec 2 (the x_size edge points along (cos yaw, -sin yaw)).
+docs/PAPER_TO_CODE.md §2 (the x_size edge points along (cos yaw, -sin yaw)).
 """
 from __future__ import annotations
 
@@ -201,7 +201,7 @@ def rotate_boxes(boxes: np.ndarray, rot: np.ndarray) -> np.ndarray:
 
 
 def augment_boxes(boxes: np.ndarray, aug: BevAug) -> np.ndarray:
-    """Apply a BEV augmentation to [n, 9] ego-frame boxes (spec 7.4 order: rotate, scale, translate, flip)."""
+    """Apply a BEV augmentation to [n, 9] ego-frame boxes (docs/PAPER_TO_CODE.md §7.4 order: rotate, scale, translate, flip)."""
     out = rotate_boxes(boxes, _rowvec_rotation(aug.rotation))
     out[:, :6] *= aug.scale
     out[:, 7:9] *= aug.scale
@@ -233,7 +233,7 @@ def augment_extrinsics(rots: torch.Tensor, trans: torch.Tensor, aug_matrix: torc
 
 def box_bottom_corners(boxes: np.ndarray) -> np.ndarray:
     """Bottom-face corners [n, 4, 2] (x, y) of boxes [n, >=7], in the cyclic order x0y0, x0y1, x1y1, x1y0
-    (x0/x1 = -/+ x_size/2 before rotation), rotated clockwise by yaw (spec 2)."""
+    (x0/x1 = -/+ x_size/2 before rotation), rotated clockwise by yaw (docs/PAPER_TO_CODE.md §2)."""
     dx, dy, yaw = boxes[:, 3], boxes[:, 4], boxes[:, 6]
     unit = np.array([[-0.5, -0.5], [-0.5, 0.5], [0.5, 0.5], [0.5, -0.5]])
     off = unit[None] * np.stack([dx, dy], -1)[:, None]  # [n, 4, 2]

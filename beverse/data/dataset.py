@@ -1,4 +1,4 @@
-"""BEVerse dataset: nuScenes keyframes -> model inputs and labels (spec 7.2-7.6).
+"""BEVerse dataset: nuScenes keyframes -> model inputs and labels (docs/PAPER_TO_CODE.md §7.2-§7.6).
 
 One item per keyframe. With S = ``config.receptive_field`` input frames and ``n_future`` future frames the window is
 F = S + n_future keyframes (past ..., present, future ...) of the same scene; frames outside the scene are invalid

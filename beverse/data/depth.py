@@ -49,7 +49,7 @@ def depth_to_network_input(depth: np.ndarray, post_rot: np.ndarray, post_trans: 
 
 def feature_cell_pixels(image_size: tuple[int, int], downsample: int) -> tuple[np.ndarray, np.ndarray]:
     """Network-input (rows ``[fH]``, cols ``[fW]``) integer pixels that the LSS frustum puts feature cells at
-    (the frustum's own u, v: ``u_j = j (W - 1) / (fW - 1)``, spec quirk 6), rounded."""
+    (the frustum's own u, v: ``u_j = j (W - 1) / (fW - 1)``, docs/QUIRKS.md #6), rounded."""
     uvd = make_frustum(image_size, downsample, (1.0, 2.0, 1.0))[0].double().numpy()  # one depth: [fH, fW, 3]
     return np.rint(uvd[:, 0, 1]).astype(np.int64), np.rint(uvd[0, :, 0]).astype(np.int64)
 

@@ -1,10 +1,10 @@
-"""Label generation: semantic map rasterization (spec 7.5) and motion labels (spec 7.6) on any task grid.
+"""Label generation: semantic map rasterization (docs/PAPER_TO_CODE.md §7.5) and motion labels (docs/PAPER_TO_CODE.md §7.6) on any task grid.
 
-Both work on the BEV layout of spec 2: ``[H = y cells, W = x cells]``, row 0 = most negative y, col 0 = most
+Both work on the BEV layout of docs/PAPER_TO_CODE.md §2: ``[H = y cells, W = x cells]``, row 0 = most negative y, col 0 = most
 negative x; inputs are in the (augmented) ego frame of their label frame, metres.
 
 Map. Per class, each vector is clipped to the grid rectangle and drawn as an open polyline with pixel coordinates
-``u = (x - x_lower) / dx``, ``v = (y - y_lower) / dy`` truncated to int32 [quirk 12]; the instance canvas carries a
+``u = (x - x_lower) / dx``, ``v = (y - y_lower) / dy`` truncated to int32 [docs/QUIRKS.md #12]; the instance canvas carries a
 running counter (shared by the classes, uint8 saturation), a second "filter" canvas a thicker line; then for
 boundary, then ped crossing, the filter canvas zeroes every lower class (boundary > crossing > divider).
 Line widths: the official OpenCV ``thickness`` is 5 for the line and 9 for the filter at 0.15 m. OpenCV (4.x and
@@ -15,11 +15,11 @@ the filter, ``res`` = the finer grid step; :func:`map_line_thickness` returns th
 them: (5, 9) at 0.15 m (official), (2, 3) at 0.3 m (3 / 5 px drawn), (1, 2) at 0.6 m (1 / 3 px drawn).
 
 Motion. Vehicles only (car, truck, construction_vehicle, bus, trailer, motorcycle, bicycle) with visibility > 1
-[quirk 17]; instance ids by first appearance over the frames (present first), from 1; bottom rectangles filled
-with pixel coordinates ``round((p - lower) / res)`` (half-to-even; +0.5 px vs. cell centres [quirk 12]);
-centerness ``exp(-d^2 / sigma^2)``, sigma = 3 px [quirk 13]; offsets and flows are (row, col) pixel
+[docs/QUIRKS.md #17]; instance ids by first appearance over the frames (present first), from 1; bottom rectangles filled
+with pixel coordinates ``round((p - lower) / res)`` (half-to-even; +0.5 px vs. cell centres [docs/QUIRKS.md #12]);
+centerness ``exp(-d^2 / sigma^2)``, sigma = 3 px [docs/QUIRKS.md #13]; offsets and flows are (row, col) pixel
 displacements, 255 = ignore; the flow of frame f-1 is measured by warping frame f's instance map into frame f-1
-(ego motion removed) with the official warp operator; the last frame's flow is always 255 [quirk 14].
+(ego motion removed) with the official warp operator; the last frame's flow is always 255 [docs/QUIRKS.md #14].
 """
 from __future__ import annotations
 
@@ -157,7 +157,7 @@ def _rasterize_boxes(boxes: np.ndarray, ids: list[int], grid: BEVGrid) -> tuple[
 
 def motion_labels(frames: Sequence[dict | None], future_egomotions: torch.Tensor, aug_transform: torch.Tensor | None,
                   grid: BEVGrid, class_names: Sequence[str] = CLASS_NAMES) -> dict[str, torch.Tensor]:
-    """Raw per-frame motion labels (spec 7.6).
+    """Raw per-frame motion labels (docs/PAPER_TO_CODE.md §7.6).
 
     Args:
         frames: T label frames (present first); each None (invalid frame) or a dict with ``boxes`` [n, 9] (ego frame
@@ -242,7 +242,7 @@ def motion_labels(frames: Sequence[dict | None], future_egomotions: torch.Tensor
 
 def align_motion_labels(labels: dict[str, torch.Tensor], future_egomotions: torch.Tensor,
                         aug_transform: torch.Tensor | None, grid: BEVGrid) -> dict[str, torch.Tensor]:
-    """Warp raw per-frame motion labels into the present frame (spec 7.6, done by the official motion head).
+    """Warp raw per-frame motion labels into the present frame (docs/PAPER_TO_CODE.md §7.6, done by the official motion head).
 
     Args:
         labels: any of ``MOTION_LABEL_KEYS`` with shape [B, T, H, W] or [B, T, C, H, W].
@@ -252,7 +252,7 @@ def align_motion_labels(labels: dict[str, torch.Tensor], future_egomotions: torc
 
     Frame 0 is returned unchanged; frame f is warped with ``A C_f inv(A)``, C_f = inv(M_0) ... inv(M_{f-1}), nearest
     sampling with the official warp operator; out-of-view pixels become 0 and offset/flow vectors are not rotated
-    [quirk 14]. Returns the same keys, shapes and dtypes.
+    [docs/QUIRKS.md #14]. Returns the same keys, shapes and dtypes.
     """
     out: dict[str, torch.Tensor] = {}
     if not labels:

@@ -1,4 +1,4 @@
-"""nuScenes map-expansion reader and the map-vector extraction of BEVerse (spec 7.5), on Shapely >= 2.
+"""nuScenes map-expansion reader and the map-vector extraction of BEVerse (docs/PAPER_TO_CODE.md §7.5), on Shapely >= 2.
 
 Reader: ``<dataroot>/maps/expansion/<location>.json`` (map expansion v1.3): nodes, lines, polygons and the layers
 this module needs (``road_divider``, ``lane_divider``, ``ped_crossing``, ``road_segment``, ``lane``). Locations are
@@ -7,7 +7,7 @@ loaded lazily, one file per location actually used.
 Extraction, for one ego pose (everything returned in the ego-aligned local frame, metres: x forward, y left):
 
 * patch centred at the ego (x, y) in global coordinates, ``patch_size`` = (extent along y, extent along x)
-  (102.4 m x 102.4 m in BEVerse: the *detection* grid extent [quirk 16]), rotated by the ego yaw in degrees;
+  (102.4 m x 102.4 m in BEVerse: the *detection* grid extent [docs/QUIRKS.md #16]), rotated by the ego yaw in degrees;
 * **divider** (label 0): ``road_divider`` + ``lane_divider`` lines clipped to the rotated patch, rotated by -yaw
   about the ego and shifted to the ego origin;
 * **ped crossing** (label 1): the two longest edges (squared length) of each ``ped_crossing`` exterior ring,
@@ -16,7 +16,7 @@ Extraction, for one ego pose (everything returned in the ego-aligned local frame
   oriented clockwise and interior rings counter-clockwise, each clipped to the local box shrunk by 0.2 m,
   multi-lines line-merged;
 * every LineString (parts of multi-lines separately) is resampled at 1 m arc length, distances 0, 1, 2, ... <
-  length: the end point is dropped [quirk 16]; z = 0 is appended.
+  length: the end point is dropped [docs/QUIRKS.md #16]; z = 0 is appended.
 """
 from __future__ import annotations
 
@@ -181,7 +181,7 @@ def _polygon_parts(geom: BaseGeometry) -> list[Polygon]:
 
 
 def sample_line(line: LineString, step: float = SAMPLE_STEP) -> np.ndarray:
-    """Points [n, 2] at arc lengths 0, step, 2 step, ... < length (the end point is dropped [quirk 16])."""
+    """Points [n, 2] at arc lengths 0, step, 2 step, ... < length (the end point is dropped [docs/QUIRKS.md #16])."""
     distances = np.arange(0.0, line.length, step)
     if distances.size == 0:
         return np.zeros((0, 2))
@@ -258,7 +258,7 @@ def _boundary_contours(roads: list[Polygon], lanes: list[Polygon],
 
 def extract_map_vectors(m: MapExpansion, ego_translation: np.ndarray, ego_yaw: float,
                         patch_size: tuple[float, float] = (102.4, 102.4)) -> list[MapVector]:
-    """Map vectors around an ego pose (spec 7.5), in the ego-aligned local frame.
+    """Map vectors around an ego pose (docs/PAPER_TO_CODE.md §7.5), in the ego-aligned local frame.
 
     Args:
         m: the location's map.

@@ -10,7 +10,7 @@ What it reproduces from ``nuscenes-devkit`` 1.2:
 * scenes as the sample linked list from ``first_sample_token``; split membership by scene name from the mini split
   lists built in here and from ``<dataroot>/<version>/splits.json``.
 
-On top of the tables, :func:`build_sample_info` produces the mmdet3d/BEVerse "info" of one keyframe (spec 7.1): the
+On top of the tables, :func:`build_sample_info` produces the mmdet3d/BEVerse "info" of one keyframe (docs/PAPER_TO_CODE.md §7.1): the
 LIDAR_TOP keyframe's ego pose and calibration, per camera the camera -> LiDAR transform (through the camera's own
 ego pose), and the annotations as 7-dim LiDAR-frame boxes ``(x, y, z_centre, w, l, h, -yaw_nus - pi/2)`` exactly as
 the devkit's ``get_sample_data`` + mmdet3d's converter compute them.
@@ -375,7 +375,7 @@ class NuScenesTables:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Sample info (spec 7.1)
+# Sample info (docs/PAPER_TO_CODE.md §7.1)
 # ----------------------------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -401,10 +401,10 @@ class CameraInfo:
 
 @dataclass(frozen=True)
 class SampleInfo:
-    """The mmdet3d/BEVerse info of one keyframe (spec 7.1), geometry in float64.
+    """The mmdet3d/BEVerse info of one keyframe (docs/PAPER_TO_CODE.md §7.1), geometry in float64.
 
     Boxes are in the LIDAR_TOP frame: ``gt_boxes`` [n, 7] = (x, y, z_centre, w, l, h, yaw) with
-    yaw = -yaw_nus - pi/2 (mmdet3d 0.17 LiDAR convention, spec 2); ``gt_velocity`` [n, 2] (vx, vy) m/s in the
+    yaw = -yaw_nus - pi/2 (mmdet3d 0.17 LiDAR convention, docs/PAPER_TO_CODE.md §2); ``gt_velocity`` [n, 2] (vx, vy) m/s in the
     LiDAR frame, NaN where the devkit cannot estimate it.
     """
 
@@ -479,7 +479,7 @@ def _pose(tables: NuScenesTables, rec: dict[str, Any], table: str) -> np.ndarray
 def build_sample_info(tables: NuScenesTables, sample_token: str,
                       camera_names: Iterable[str] = CAMERA_NAMES,
                       class_names: Sequence[str] = CLASS_NAMES) -> SampleInfo:
-    """The info of one keyframe with mmdet3d-converter semantics (spec 7.1).
+    """The info of one keyframe with mmdet3d-converter semantics (docs/PAPER_TO_CODE.md §7.1).
 
     Raises DataError if a table record, the calibration or a camera key frame is missing/corrupt.
     """

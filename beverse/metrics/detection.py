@@ -1,4 +1,4 @@
-"""nuScenes detection evaluation (spec 9.1): a thin wrapper around the official nuscenes-devkit ``DetectionEval``.
+"""nuScenes detection evaluation (docs/PAPER_TO_CODE.md §9.1): a thin wrapper around the official nuscenes-devkit ``DetectionEval``.
 
 The metric itself (mAP, NDS, TP errors) is *not* re-implemented here; install ``nuscenes-devkit`` to use it.
 Records come from :func:`beverse.postprocess.detection.to_nuscenes_results`.

@@ -1,4 +1,4 @@
-"""Accumulating per-class IoU (spec 9.2): the semantic-map metric and the building block of the motion IoU."""
+"""Accumulating per-class IoU (docs/PAPER_TO_CODE.md §9.2): the semantic-map metric and the building block of the motion IoU."""
 from __future__ import annotations
 
 import torch
@@ -49,7 +49,7 @@ class IntersectionOverUnion:
 
 
 class MapIoU:
-    """Semantic map IoU over a dataset (spec 9.2): classes background / divider / ped crossing / boundary;
+    """Semantic map IoU over a dataset (docs/PAPER_TO_CODE.md §9.2): classes background / divider / ped crossing / boundary;
     the reported map IoU is the mean over classes 1..n-1 (background excluded), in percent."""
 
     def __init__(self, n_classes: int = 4) -> None:

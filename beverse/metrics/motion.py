@@ -1,4 +1,4 @@
-"""Future instance metrics (spec 9.3): vehicle IoU and video panoptic quality (VPQ) on two ranges.
+"""Future instance metrics (docs/PAPER_TO_CODE.md §9.3): vehicle IoU and video panoptic quality (VPQ) on two ranges.
 
 Ranges are square crops applied as the same kind of slice on rows and cols of the motion grid: the central
 ``crop_m`` metres ('30x30': pixels 70..129 of the official 200-px, 0.5 m grid) and the full grid ('100x100').
@@ -41,7 +41,7 @@ def evaluation_ranges(grid: BEVGrid, crop_m: float = CENTRE_CROP_M) -> dict[str,
 
 
 class PanopticMetric:
-    """Video panoptic quality with classes {0 background (stuff), 1 vehicle (thing)} (spec 9.3).
+    """Video panoptic quality with classes {0 background (stuff), 1 vehicle (thing)} (docs/PAPER_TO_CODE.md §9.3).
 
     Per frame, segments are the background and each instance id; a GT and a predicted segment match when their
     IoU > 0.5 and their classes agree (IoU = (intersection + 1e-9) / (union + 1e-9) as the official metric, so an

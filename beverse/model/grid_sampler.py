@@ -1,4 +1,4 @@
-"""Grid sampler (the official BevFeatureSlicer, spec 4.5): re-sample the shared BEV map onto a task's grid.
+"""Grid sampler (the official BevFeatureSlicer, docs/PAPER_TO_CODE.md §4.5): re-sample the shared BEV map onto a task's grid.
 
 Task grids are runtime values (the studio changes them live). Bilinear, ``align_corners=True``, zero padding.
 """

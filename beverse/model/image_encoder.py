@@ -1,4 +1,4 @@
-"""Image-view encoder pieces (spec 4.1, 4.2): backbone factory and the FPN_LSS neck.
+"""Image-view encoder pieces (docs/PAPER_TO_CODE.md §4.1, §4.2): backbone factory and the FPN_LSS neck.
 
 The top-level model holds ``img_backbone`` (from :func:`build_backbone`) and ``img_neck`` (:class:`FPN_LSS`)
 directly, so the state-dict keys are ``img_backbone.*`` / ``img_neck.*`` as in the official checkpoint.

@@ -1,6 +1,6 @@
 """Small convolution blocks shared by the BEVerse task encoder and decoders.
 
-Each block reproduces the sub-module names of the official code so that state-dict keys match (spec 5.2):
+Each block reproduces the sub-module names of the official code so that state-dict keys match (docs/PAPER_TO_CODE.md §5.2):
 
 * :class:`ConvModule` - mmcv naming ``conv`` / ``bn`` (CenterPoint shared conv and SeparateHead first convs).
 * :class:`ConvBlock` - FIERY naming ``conv`` / ``norm`` (future predictor convs, ConvGRU state conv).
@@ -73,7 +73,7 @@ def conv_bn_relu_head(in_channels: int, mid_channels: int, out_channels: int) ->
 
 
 class BasicBlock(nn.Module):
-    """mmdet ResNet ``BasicBlock`` as used by BEVerse's BevEncode (spec 4.5).
+    """mmdet ResNet ``BasicBlock`` as used by BEVerse's BevEncode (docs/PAPER_TO_CODE.md §4.5).
 
     conv3x3(stride, no bias) - BN - ReLU - conv3x3 (no bias) - BN, plus shortcut, ReLU. With ``stride == 2`` the
     shortcut (``downsample``) is a plain Conv2d 3x3 stride 2 padding 1 **with bias and without BN** (official layout).
@@ -100,7 +100,7 @@ class BasicBlock(nn.Module):
 
 
 class Bottleneck(nn.Module):
-    """FIERY ``Bottleneck`` residual block (spec 4.8), optionally downsampling by 2.
+    """FIERY ``Bottleneck`` residual block (docs/PAPER_TO_CODE.md §4.8), optionally downsampling by 2.
 
     Residual branch (``layers``), with ``b = in_channels // 2``: 1x1 conv (in -> b) - BN - ReLU; 3x3 conv (b -> b,
     stride 2 when downsampling) - BN - ReLU; 1x1 conv (b -> out) - BN - ReLU; Dropout2d(0).

@@ -1,4 +1,4 @@
-"""Multi-task head (spec 4.5): per task, grid sampler -> task encoder -> task decoder.
+"""Multi-task head (docs/PAPER_TO_CODE.md §4.5): per task, grid sampler -> task encoder -> task decoder.
 
 With ``shared_feature`` (the official alternative, used by the CPU preset) one task encoder runs on the full BEV map
 and the per-task grid samplers then re-sample that encoded map for each decoder.

@@ -1,6 +1,6 @@
-"""Swin Transformer image backbone, mmcv/mmseg flavour (spec 4.1).
+"""Swin Transformer image backbone, mmcv/mmseg flavour (docs/PAPER_TO_CODE.md §4.1).
 
-Module and parameter names follow the official BEVerse checkpoint (spec 5.2), relative to ``img_backbone.``:
+Module and parameter names follow the official BEVerse checkpoint (docs/PAPER_TO_CODE.md §5.2), relative to ``img_backbone.``:
 ``patch_embed.{projection,norm}``, ``stages.{i}.blocks.{j}.{norm1,attn.w_msa.*,norm2,ffn.layers.*}``,
 ``stages.{i}.downsample.{norm,reduction}`` and one output LayerNorm ``norm{i}`` per returned stage.
 

@@ -1,4 +1,4 @@
-"""BevEncode: the task-private BEV encoder of BEVerse's multi-task head (spec 4.5).
+"""BevEncode: the task-private BEV encoder of BEVerse's multi-task head (docs/PAPER_TO_CODE.md §4.5).
 
 Three stages of mmdet BasicBlocks (strides 2, 2, 2) followed by lssfpn-style upsampling:
 ``up1`` fuses the 1/8 map (upsampled) with the 1/2 map, ``up2`` returns to the input resolution.
@@ -48,7 +48,7 @@ class Up(nn.Module):
 
 
 class BevEncode(nn.Module):
-    """Task encoder ``[B, in_channels, H, W] -> [B, cfg.out_channels, H, W]`` (spec 4.5).
+    """Task encoder ``[B, in_channels, H, W] -> [B, cfg.out_channels, H, W]`` (docs/PAPER_TO_CODE.md §4.5).
 
     * ``layers.{s}.{k}``: stage s (channels ``cfg.stage_channels[s]``, ``cfg.blocks[s]`` BasicBlocks, the first of
       stride 2 with a biased 3x3 conv shortcut). Stage outputs at 1/2, 1/4, 1/8 resolution (ceil for odd sizes).

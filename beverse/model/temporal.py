@@ -1,4 +1,4 @@
-"""Spatio-temporal BEV encoder (spec 4.4): ego-motion alignment of past BEV maps + Temporal3DConvModel.
+"""Spatio-temporal BEV encoder (docs/PAPER_TO_CODE.md §4.4): ego-motion alignment of past BEV maps + Temporal3DConvModel.
 
 Input BEV maps ``[B, S, C, H=y, W=x]`` for frames t-S+1 .. t, each in its own (augmented) ego frame.
 Output: the present BEV feature ``[B, C, H, W]`` in the present ego frame.
@@ -19,7 +19,7 @@ class ConvBN3d(nn.Module):
 
     Names ``conv`` / ``norm`` as the official CausalConv3d / 1x1x1 blocks. ``[B, C, T, H, W] -> [B, C', T, H, W]``.
     The convolution is computed as one conv2d over stacked time slices: exact, and on CPU much faster than the
-    small-channel Conv3d kernels (``../shared/notes/CPU_PERF.md``).
+    small-channel Conv3d kernels (equality: ``tests/test_temporal.py::test_causal_conv_equals_conv3d``).
     """
 
     def __init__(self, cin: int, cout: int, kernel: tuple[int, int, int] = (1, 1, 1), relu: bool = True):
@@ -66,7 +66,7 @@ class PyramidPooling(nn.Module):
 
 
 class TemporalBlock(nn.Module):
-    """FIERY TemporalBlock: three conv paths + pyramid pooling, 1x1x1 aggregation, residual (spec 4.4 d)."""
+    """FIERY TemporalBlock: three conv paths + pyramid pooling, 1x1x1 aggregation, residual (docs/PAPER_TO_CODE.md §4.4 (d))."""
 
     def __init__(self, cin: int, cout: int):
         super().__init__()
@@ -95,7 +95,7 @@ def align_past_frames(x: torch.Tensor, future_egomotions: torch.Tensor, grid: BE
 
     x ``[B, S, C, H, W]``; future_egomotions ``[B, >=S, 6]`` (entry k: motion of frame k -> k+1).
     Frame S-1 (present) is untouched; frame k uses ``C_k = F_k @ F_{k+1} @ ... @ F_{S-2}``, which for S = 3 is the
-    official ``F_0 @ F_1`` [quirk 2: the geometric composition would be F_1 @ F_0], conjugated by the BEV
+    official ``F_0 @ F_1`` [docs/QUIRKS.md #2: the geometric composition would be F_1 @ F_0], conjugated by the BEV
     augmentation ``A C inv(A)``.
     """
     b, s = x.shape[:2]
@@ -111,7 +111,7 @@ def align_past_frames(x: torch.Tensor, future_egomotions: torch.Tensor, grid: BE
 class Temporal3DConvModel(nn.Module):
     """Ego-motion alignment, ego-pose channels, invalid-frame fill, two TemporalBlocks and the skip connection.
 
-    State dict: ``model.{0,1}.*`` (spec 5.2). forward -> present ``[B, C, H, W]``.
+    State dict: ``model.{0,1}.*`` (docs/PAPER_TO_CODE.md §5.2). forward -> present ``[B, C, H, W]``.
     """
 
     def __init__(self, channels: int, grid: BEVGrid, cfg: TemporalConfig):
@@ -128,7 +128,7 @@ class Temporal3DConvModel(nn.Module):
         if align:
             x = align_past_frames(x, future_egomotions, self.grid, aug_transform)
         if self.cfg.input_egopose:
-            # [quirk 3] frame k gets the raw (un-augmented) motion of frame k-1; frame 0 gets zeros
+            # [docs/QUIRKS.md #3] frame k gets the raw (un-augmented) motion of frame k-1; frame 0 gets zeros
             poses = torch.cat([torch.zeros_like(future_egomotions[:, :1]), future_egomotions[:, : s - 1]], 1)
             poses = poses[:, :, :, None, None].to(x.dtype).expand(b, s, 6, h, w)
             x = torch.cat([x, poses], 2)
@@ -144,7 +144,7 @@ class Temporal3DConvModel(nn.Module):
 
 
 def fill_invalid_past(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """[quirk 4] For samples with an invalid input frame, overwrite frames 0..v with frame v+1, v = first invalid
+    """[docs/QUIRKS.md #4] For samples with an invalid input frame, overwrite frames 0..v with frame v+1, v = first invalid
     index. x ``[B, S, C, H, W]``, valid ``[B, S]`` bool."""
     if bool(valid.all()):
         return x

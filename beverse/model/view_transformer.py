@@ -1,4 +1,4 @@
-"""View transformer (LSS, spec 4.3): depth net, frustum lifting and BEV pooling.
+"""View transformer (LSS, docs/PAPER_TO_CODE.md §4.3): depth net, frustum lifting and BEV pooling.
 
 Frames: image pixels of the *network input* (after image-view augmentation) -> camera -> ego frame of the same
 keyframe (BEV-augmented in training). BEV output layout ``[C, H = y cells, W = x cells]``.
@@ -73,7 +73,7 @@ def frustum_to_ego(frustum: torch.Tensor, cams: CameraGeometry) -> torch.Tensor:
 def voxel_ranks(points: torch.Tensor, grid: BEVGrid) -> torch.Tensor:
     """Flat BEV cell index ``iz * H * W + iy * W + ix`` of every point, or -1 outside the grid.
 
-    [quirk 5] indices by truncation toward zero (``.long()``), not floor: points up to one cell below the lower bound
+    [docs/QUIRKS.md #5] indices by truncation toward zero (``.long()``), not floor: points up to one cell below the lower bound
     land in cell 0. ``points [..., 3]`` -> ``[...]`` int64.
     """
     lower = torch.tensor([b[0] for b in (grid.xbound, grid.ybound, grid.zbound)], dtype=points.dtype, device=points.device)
@@ -144,7 +144,7 @@ class PoolingPlan:
 class TransformerLSS(nn.Module):
     """LSS view transformer: ``depthnet`` (1x1 conv to D + C), frustum, geometry and sum pooling.
 
-    State dict: ``frustum`` [D, fH, fW, 3] (non-trainable parameter, [quirk 7]), ``depthnet.weight/bias``.
+    State dict: ``frustum`` [D, fH, fW, 3] (non-trainable parameter, [docs/QUIRKS.md #7]), ``depthnet.weight/bias``.
     """
 
     def __init__(self, in_channels: int, image_size: tuple[int, int], cfg: ViewTransformerConfig, plan_cache: int = 32):

@@ -1,8 +1,8 @@
-"""CenterPoint decoding and post-processing of the detection head (spec 8.1), ego -> LiDAR conversion and the
+"""CenterPoint decoding and post-processing of the detection head (docs/PAPER_TO_CODE.md §8.1), ego -> LiDAR conversion and the
 nuScenes submission format.
 
 Frames: decoded boxes are 9-vectors (x, y, z_bottom, x_size, y_size, z_size, yaw, vx, vy) in the ego frame
-(clockwise-yaw mmdet3d 0.17 convention, spec 2); :func:`ego_to_lidar` moves them to the LiDAR frame and
+(clockwise-yaw mmdet3d 0.17 convention, docs/PAPER_TO_CODE.md §2); :func:`ego_to_lidar` moves them to the LiDAR frame and
 :func:`to_nuscenes_results` to nuScenes global records.
 
 Rotated BEV IoU: exact convex-polygon intersection, vectorised over box pairs. The intersection of two convex
@@ -209,7 +209,7 @@ NMS_ROTATE, NMS_CIRCLE = "rotate", "circle"
 
 @dataclass(frozen=True)
 class DetTestConfig:
-    """CenterPoint test-time settings (spec 1.4 test_cfg / bbox coder); one entry per task group where a tuple.
+    """CenterPoint test-time settings (docs/PAPER_TO_CODE.md §1.4 test_cfg / bbox coder); one entry per task group where a tuple.
 
     ``nms_rescale_factor[g]`` holds one factor per class of group g (scale-NMS). ``min_radius[g]`` is the
     circle-NMS squared-distance threshold. The post-centre range is the detection grid grown by
@@ -268,7 +268,7 @@ def topk_heatmap(heat: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor
 
 def decode_group(pred: Mapping[str, torch.Tensor], grid: BEVGrid, test: DetTestConfig = DEFAULT_TEST_CFG
                  ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-    """CenterPoint box coder for one task group (spec 8.1 steps 1-3).
+    """CenterPoint box coder for one task group (docs/PAPER_TO_CODE.md §8.1 steps 1-3).
 
     Args:
         pred: reg ``[B,2,H,W]``, height ``[B,1,H,W]`` (gravity z), dim ``[B,3,H,W]`` (log sizes), rot ``[B,2,H,W]``
@@ -298,7 +298,7 @@ def decode_group(pred: Mapping[str, torch.Tensor], grid: BEVGrid, test: DetTestC
 
 def nms_group(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, group: int, grid: BEVGrid,
               test: DetTestConfig = DEFAULT_TEST_CFG) -> torch.Tensor:
-    """NMS of one group's decoded boxes (spec 8.1 step 4). ``boxes [K, 9]`` gravity z; ``labels`` group-local.
+    """NMS of one group's decoded boxes (docs/PAPER_TO_CODE.md §8.1 step 4). ``boxes [K, 9]`` gravity z; ``labels`` group-local.
 
     Returns the kept indices (score order), after the final post-centre range check.
     """
@@ -321,7 +321,7 @@ def nms_group(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, g
 
 def decode_detections(preds: Sequence[Mapping[str, torch.Tensor]], cfg: DetHeadConfig,
                       test: DetTestConfig = DEFAULT_TEST_CFG) -> list[Detections]:
-    """Full detection post-processing (spec 8.1 steps 1-5): decode, per-group NMS, merge groups (global labels),
+    """Full detection post-processing (docs/PAPER_TO_CODE.md §8.1 steps 1-5): decode, per-group NMS, merge groups (global labels),
     gravity -> bottom z. Returns one :class:`Detections` (ego frame) per sample."""
     if len(test.nms_type) != len(cfg.tasks):
         raise ValueError(f"test config has {len(test.nms_type)} groups, head has {len(cfg.tasks)}")
@@ -346,7 +346,7 @@ def decode_detections(preds: Sequence[Mapping[str, torch.Tensor]], cfg: DetHeadC
 # Frames and nuScenes format
 # ---------------------------------------------------------------------------------------------------------------
 def ego_to_lidar(boxes: torch.Tensor, lidar2ego_rot: torch.Tensor, lidar2ego_trans: torch.Tensor) -> torch.Tensor:
-    """Ego-frame 9-dim boxes ``[N, 9]`` -> LiDAR frame (spec 8.1 step 6).
+    """Ego-frame 9-dim boxes ``[N, 9]`` -> LiDAR frame (docs/PAPER_TO_CODE.md §8.1 step 6).
 
     ``lidar2ego_rot [3, 3]`` maps LiDAR to ego column vectors (p_ego = R p_lidar + t). Centres:
     p_lidar = R^T (p_ego - t) (the mmdet3d row-vector rotate with R); yaw += atan2(R[1,0], R[0,0]);
@@ -416,7 +416,7 @@ DEFAULT_ATTRIBUTE: dict[str, str] = {
 
 
 def nuscenes_attribute(name: str, speed: float) -> str:
-    """Attribute of a detection from its class and speed (spec 8.1 step 7)."""
+    """Attribute of a detection from its class and speed (docs/PAPER_TO_CODE.md §8.1 step 7)."""
     if speed > MOVING_SPEED:
         if name in _VEHICLES:
             return "vehicle.moving"
@@ -440,7 +440,7 @@ def _rot_z(yaw: np.ndarray) -> np.ndarray:
 def to_nuscenes_results(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, sample_token: str,
                         lidar2ego: np.ndarray, ego2global: np.ndarray,
                         class_names: Sequence[str] = CLASS_NAMES) -> list[dict]:
-    """nuScenes submission records of one sample (spec 8.1 step 7).
+    """nuScenes submission records of one sample (docs/PAPER_TO_CODE.md §8.1 step 7).
 
     Args:
         boxes: ``[N, 9]`` LiDAR-frame boxes (bottom z, clockwise yaw), e.g. from :func:`ego_to_lidar`.

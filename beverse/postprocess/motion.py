@@ -1,4 +1,4 @@
-"""Future instance post-processing (spec 8.3): centres, offset-vote grouping, Hungarian temporal consistency,
+"""Future instance post-processing (docs/PAPER_TO_CODE.md §8.3): centres, offset-vote grouping, Hungarian temporal consistency,
 trajectories.
 
 All maps are on the motion grid, laid out ``[..., H = rows (y), W = cols (x)]`` in the present ego frame.
@@ -35,7 +35,7 @@ def find_instance_centres(centerness: torch.Tensor, threshold: float = CENTRE_TH
     """Peaks of a centerness probability map ``[H, W]`` -> ``[K, 2]`` long (row, col).
 
     Values <= threshold become -1; a pixel is a centre if it equals its 3x3 max-pool and is > 0.
-    [quirk 11] at most ``max_centres`` are kept, the *first in raster order*, not the highest scoring.
+    [docs/QUIRKS.md #11] at most ``max_centres`` are kept, the *first in raster order*, not the highest scoring.
     """
     c = torch.where(centerness > threshold, centerness, torch.full_like(centerness, -1.0))
     pooled = F.max_pool2d(c[None, None], kernel_size=kernel, stride=1, padding=(kernel - 1) // 2)[0, 0]
@@ -74,7 +74,7 @@ def make_consecutive(ids: torch.Tensor) -> torch.Tensor:
 
 
 def instance_segmentation(foreground: torch.Tensor, centerness: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
-    """Per-frame instance maps (spec 8.3 steps 2-3).
+    """Per-frame instance maps (docs/PAPER_TO_CODE.md §8.3 steps 2-3).
 
     Args:
         foreground: ``[T, H, W]`` bool; centerness: ``[T, H, W]`` probabilities; offset: ``[T, 2, H, W]``.
@@ -98,7 +98,7 @@ def _mean_positions(grid: torch.Tensor, ids: torch.Tensor, wanted: list[int]) ->
 
 def make_temporally_consistent(instance: torch.Tensor, flow: torch.Tensor,
                                threshold: float = MATCHING_THRESHOLD) -> torch.Tensor:
-    """Hungarian id propagation through time (spec 8.3 step 4) for one sample.
+    """Hungarian id propagation through time (docs/PAPER_TO_CODE.md §8.3 step 4) for one sample.
 
     Args:
         instance: ``[T, H, W]`` per-frame consecutive ids. flow: ``[T, 2, H, W]`` (row, col) pixels, frame t -> t+1.
@@ -106,7 +106,7 @@ def make_temporally_consistent(instance: torch.Tensor, flow: torch.Tensor,
     Returns ``[T, H, W]`` long, ids consistent over time. Frame 0 keeps its ids; every id of frame t is moved by the
     mean flow of its pixels and matched (L2, linear_sum_assignment) to the centres of frame t+1; matches at distance
     >= ``threshold`` are dropped; unmatched t+1 ids get fresh ids (running max + 1, ascending raw id order).
-    [quirk 11] if frame t or t+1 has no instance, frame t+1 is copied with its raw ids and the running max is not
+    [docs/QUIRKS.md #11] if frame t or t+1 has no instance, frame t+1 is copied with its raw ids and the running max is not
     advanced (ids may then collide with earlier ones).
     """
     t_len, h, w = instance.shape

@@ -1,4 +1,4 @@
-"""Semantic map post-processing (spec 8.2): plain argmax over the class logits (no threshold)."""
+"""Semantic map post-processing (docs/PAPER_TO_CODE.md §8.2): plain argmax over the class logits (no threshold)."""
 from __future__ import annotations
 
 import torch

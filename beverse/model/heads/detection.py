@@ -1,4 +1,4 @@
-"""Detection decoder: CenterPoint head (CenterHeadv1 + SeparateHead, spec 1.4 and 4.6).
+"""Detection decoder: CenterPoint head (CenterHeadv1 + SeparateHead, docs/PAPER_TO_CODE.md §1.4 and §4.6).
 
 Decoding, losses and targets live elsewhere; this module only maps the 3D-detection BEV feature to the raw
 per-group prediction maps.
@@ -17,7 +17,7 @@ COMMON_HEADS: tuple[tuple[str, int], ...] = (("reg", 2), ("height", 1), ("dim", 
 
 HEATMAP = "heatmap"
 HEATMAP_INIT_BIAS = -2.19
-"""Intended CenterPoint heatmap bias (-log((1 - 0.1) / 0.1)); not applied by the official run (quirk 20)."""
+"""Intended CenterPoint heatmap bias (-log((1 - 0.1) / 0.1)); not applied by the official run (docs/QUIRKS.md #20)."""
 
 
 class SeparateHead(nn.Module):
@@ -47,7 +47,7 @@ class CenterHead(nn.Module):
     ``[B, in_channels, H, W] -> list`` (one dict per group of ``cfg.tasks``, see :class:`SeparateHead`).
     Tiny (in 256, share 64, head_conv 64, 6 groups): 1,519,686 parameters.
 
-    Init: PyTorch defaults, which is what the official run effectively used (quirk 20: mmcv's init never reaches the
+    Init: PyTorch defaults, which is what the official run effectively used (docs/QUIRKS.md #20: mmcv's init never reaches the
     decoders). Call :meth:`init_heatmap_bias` to get CenterPoint's intended -2.19 for training from scratch.
     """
 

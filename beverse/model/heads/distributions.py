@@ -1,4 +1,4 @@
-"""Spatial Gaussian distribution modules of the motion decoder (FIERY, spatial variant; spec 4.8).
+"""Spatial Gaussian distribution modules of the motion decoder (FIERY, spatial variant; docs/PAPER_TO_CODE.md §4.8).
 
 "Spatial" = no global pooling: the latent is a ``[B, latent_dim, H/4, W/4]`` map of diagonal Gaussians.
 """

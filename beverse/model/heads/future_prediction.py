@@ -22,7 +22,7 @@ def warp_with_flow(x: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     """Backward-warp ``x [B, C, H, W]`` by a pixel flow ``flow [B, 2, H, W]`` (channel 0 = x/col, 1 = y/row).
 
     ``out[b, :, i, j] = x[b, :, i + flow[b, 1, i, j], j + flow[b, 0, i, j]]``, bilinear, zero outside
-    (normalised as ``2 p / (size - 1) - 1`` with align_corners=True, spec 4.8 step 3).
+    (normalised as ``2 p / (size - 1) - 1`` with align_corners=True, docs/PAPER_TO_CODE.md §4.8 step 3).
     """
     _, _, height, width = x.shape
     rows = torch.arange(height, dtype=flow.dtype, device=flow.device).view(1, height, 1)
@@ -59,7 +59,7 @@ class ConvGRUCell(nn.Module):
 
 
 class ResFuturePrediction(nn.Module):
-    """BEVerse iterative-flow future predictor (spec 4.8, quirks 9-10).
+    """BEVerse iterative-flow future predictor (docs/PAPER_TO_CODE.md §4.8, docs/QUIRKS.md #9, #10).
 
     Per step n = 1..n_future, with ``s_0 = P``:
     flow = offset_pred(offset_conv([Z, s])) (latent first); warped = warp_with_flow(s, flow);

@@ -1,4 +1,4 @@
-"""Motion decoder: BEVerse IterativeFlow (multi-frame) and the single-frame MotionHead (spec 1.6, 4.8, 6.4).
+"""Motion decoder: BEVerse IterativeFlow (multi-frame) and the single-frame MotionHead (docs/PAPER_TO_CODE.md §1.6, §4.8, §6.4).
 
 Instance post-processing and the losses live elsewhere; this module produces the raw per-frame maps.
 """
@@ -41,7 +41,7 @@ class MotionHead(nn.Module):
       (:class:`ResFuturePrediction` for ``"iterative_flow"``, :class:`FuturePrediction` for ``"fiery"``).
 
     Tiny IterativeFlow (C 256, latent 32, 4 future): 8,140,021 parameters. PyTorch default init except
-    ``offset_pred`` (as in the official run, quirk 20); :meth:`init_center_bias` gives the intended -2.19.
+    ``offset_pred`` (as in the official run, docs/QUIRKS.md #20); :meth:`init_center_bias` gives the intended -2.19.
     """
 
     def __init__(self, in_channels: int, cfg: MotionHeadConfig) -> None:
@@ -86,7 +86,7 @@ class MotionHead(nn.Module):
 
         Training with labels: z = mu_future + exp(log_sigma_future) * noise (noise ~ N(0, 1) unless given), and the
         dict holds present/future mu and log_sigma. Otherwise the present distribution is used, with zero noise at
-        inference (z = mu_present, quirk 10) and N(0, 1) noise in training; the dict is then empty.
+        inference (z = mu_present, docs/QUIRKS.md #10) and N(0, 1) noise in training; the dict is then empty.
         """
         present_mu, present_log_sigma = self.present_distribution(present)
         distributions: dict[str, torch.Tensor] = {}

@@ -1,4 +1,4 @@
-"""Semantic map decoder (MapHead, spec 1.5 and 4.7)."""
+"""Semantic map decoder (MapHead, docs/PAPER_TO_CODE.md §1.5 and §4.7)."""
 from __future__ import annotations
 
 import torch
@@ -15,7 +15,7 @@ class MapHead(nn.Module):
     """``[B, in_channels, H, W] -> logits [B, cfg.num_classes, H, W]``.
 
     One task head ``task_heads.semantic_seg``: Conv3x3(in -> in, no bias) - BN - ReLU - Conv1x1(in -> classes, bias).
-    Classes: 0 background, 1 divider, 2 pedestrian crossing, 3 boundary; inference is argmax (spec 8.2).
+    Classes: 0 background, 1 divider, 2 pedestrian crossing, 3 boundary; inference is argmax (docs/PAPER_TO_CODE.md §8.2).
     Tiny (in 256): 591,364 parameters. PyTorch default init (as in the official run).
     """
 
