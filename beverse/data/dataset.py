@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -40,7 +41,8 @@ from beverse.data.augmentation import (BevAug, apply_image_aug, augment_boxes, a
 from beverse.data.depth import cell_depth_targets, depth_to_network_input, read_depth_png
 from beverse.data.labels import motion_labels, rasterize_map
 from beverse.data.map_vectors import MapStore, MapVector, extract_map_vectors
-from beverse.data.nuscenes import DataError, NuScenesTables, SampleInfo, build_sample_info
+from beverse.data.index import open_tables
+from beverse.data.nuscenes import DataError, SampleInfo, build_sample_info
 from beverse.geometry import mat_to_pose_vec
 
 __all__ = ["BEVerseDataset", "collate", "IMAGENET_MEAN", "IMAGENET_STD", "load_image"]
@@ -48,6 +50,8 @@ __all__ = ["BEVerseDataset", "collate", "IMAGENET_MEAN", "IMAGENET_STD", "load_i
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 EMPTY_GT_RETRIES = 20
+INFO_CACHE = 256
+"""Sample infos kept per process (a bounded LRU: a loader worker's memory does not grow over an epoch)."""
 _MEAN_255 = torch.tensor(IMAGENET_MEAN) * 255.0
 _INV_STD_255 = 1.0 / (torch.tensor(IMAGENET_STD) * 255.0)
 
@@ -81,19 +85,24 @@ class BEVerseDataset(torch.utils.data.Dataset):
         seed: seed of the augmentation RNG (per process); None = OS entropy.
         train_resize_lim: override of ``config.train_resize_lim`` (factor on the stored image).
         filter_empty_gt: in training, replace items without detection boxes (mmdet3d ``filter_empty_gt``).
+        index: read the tables through the memory-mapped index (:mod:`beverse.data.index`, built on first use);
+            False = the plain in-memory reader; None = the index unless ``$BEVERSE_NO_INDEX=1``.
+        index_dir: parent folder of the index (default: beside the tables, else the user cache;
+            ``$BEVERSE_INDEX_DIR`` overrides).
     """
 
     def __init__(self, dataroot: str | Path, version: str, config: BEVerseConfig, split: str | None = None,
                  train: bool = False, *, seed: int | None = None,
                  train_resize_lim: tuple[float, float] | None = None, filter_empty_gt: bool = True,
-                 depth_targets: bool = False) -> None:
+                 depth_targets: bool = False, index: bool | None = None,
+                 index_dir: str | Path | None = None) -> None:
         self.dataroot = Path(dataroot)
         self.version = version
         self.config = config
         self.train = train
         self.filter_empty_gt = filter_empty_gt
         self.depth_targets = depth_targets
-        self.tables = NuScenesTables(self.dataroot, version)
+        self.tables = open_tables(self.dataroot, version, index=index, index_dir=index_dir)
         self.maps = MapStore(self.dataroot)
         self.camera_names: tuple[str, ...] = CAMERA_NAMES
         self.class_names: tuple[str, ...] = CLASS_NAMES
@@ -107,7 +116,7 @@ class BEVerseDataset(torch.utils.data.Dataset):
         self._seed = seed
         self._rng_pid: int | None = None
         self._rng: np.random.Generator | None = None
-        self._infos: dict[str, SampleInfo] = {}
+        self._infos: OrderedDict[str, SampleInfo] = OrderedDict()  # LRU, INFO_CACHE entries per process
         self._warned_resize = False
 
         scene_tokens = self.tables.scenes_of_split(split)
@@ -150,9 +159,14 @@ class BEVerseDataset(torch.utils.data.Dataset):
 
     def info(self, index: int) -> SampleInfo:
         token = self._tokens[index]
-        if token not in self._infos:
-            self._infos[token] = build_sample_info(self.tables, token, self.camera_names, self.class_names)
-        return self._infos[token]
+        info = self._infos.get(token)
+        if info is None:
+            info = self._infos[token] = build_sample_info(self.tables, token, self.camera_names, self.class_names)
+            if len(self._infos) > INFO_CACHE:
+                self._infos.popitem(last=False)
+        else:
+            self._infos.move_to_end(token)
+        return info
 
     def window(self, index: int) -> list[int]:
         """F dataset indices (past .., present, future ..); -1 where outside the list or in another scene."""

@@ -38,7 +38,10 @@ __all__ = [
     "LIDAR_CHANNEL",
     "CATEGORY_TO_CLASS",
     "MINI_SPLITS",
+    "TableReader",
     "NuScenesTables",
+    "check_records",
+    "REQUIRED_FIELDS",
     "CameraInfo",
     "SampleInfo",
     "build_sample_info",
@@ -59,7 +62,7 @@ TABLE_NAMES: tuple[str, ...] = (
 LIDAR_CHANNEL = "LIDAR_TOP"
 
 # Fields read by this reader, per table (a record missing one of these is reported as corrupt).
-_REQUIRED_FIELDS: dict[str, tuple[str, ...]] = {
+REQUIRED_FIELDS: dict[str, tuple[str, ...]] = {
     "category": ("token", "name"),
     "attribute": ("token", "name"),
     "visibility": ("token",),
@@ -194,88 +197,51 @@ def load_json(path: Path) -> Any:
         raise DataError(f"corrupt JSON file {path}: {exc}") from exc
 
 
-class NuScenesTables:
-    """The nuScenes tables of one version directory, with the devkit's token indexes and reverse indexes.
+class TableReader:
+    """What the readers of a version directory share: devkit semantics on top of a few primitives.
 
-    Args:
-        dataroot: dataset root (contains ``<version>/``, ``samples/``, ``maps/``).
-        version: version directory name (any string, e.g. ``v1.0-mini``).
+    A subclass provides :meth:`get` (record by token), :meth:`table` (records in file order), the key-frame map
+    ``sample['data']`` (:meth:`_keyframes`) and ``sample['anns']`` (:meth:`_annotations`). Everything else (scene
+    lists, splits, ``box_velocity``, calibration and pose look-ups) is implemented once, here, on those primitives.
+    :class:`NuScenesTables` reads the JSON tables into memory; :class:`beverse.data.index.IndexedTables` serves the
+    same records from a memory-mapped columnar index.
     """
 
-    def __init__(self, dataroot: str | Path, version: str) -> None:
-        self.dataroot = Path(dataroot)
-        self.version = version
-        self.table_root = self.dataroot / version
-        if not self.table_root.is_dir():
-            raise DataError(f"missing table directory: {self.table_root}")
-        self._tables: dict[str, list[dict[str, Any]]] = {}
-        self._index: dict[str, dict[str, dict[str, Any]]] = {}
-        for name in TABLE_NAMES:
-            self._load_table(name)
-        if not self._tables["map"]:
-            raise DataError(f"corrupt table {self.table_path('map')}: the map table is empty")
-        self._build_reverse_index()
+    dataroot: Path
+    version: str
+    table_root: Path
 
-    # -- loading -----------------------------------------------------------------------------------------------
+    # -- primitives (subclasses) -------------------------------------------------------------------------------
+
+    def get(self, table: str, token: str, referrer: str | None = None) -> dict[str, Any]:
+        """Record of ``table`` with ``token``; raises DataError naming the table file if absent."""
+        raise NotImplementedError
+
+    def table(self, name: str) -> list[dict[str, Any]]:
+        """All records of a table, in file order."""
+        raise NotImplementedError
+
+    def _keyframes(self, sample_token: str) -> dict[str, str]:
+        """``sample['data']`` of a known sample: channel -> key-frame sample_data token."""
+        raise NotImplementedError
+
+    def _annotations(self, sample_token: str) -> list[str]:
+        """``sample['anns']`` of a known sample (annotation file order)."""
+        raise NotImplementedError
+
+    # -- shared ------------------------------------------------------------------------------------------------
 
     def table_path(self, name: str) -> Path:
         return self.table_root / f"{name}.json"
 
-    def _load_table(self, name: str) -> None:
-        path = self.table_path(name)
-        records = load_json(path)
-        if not isinstance(records, list):
-            raise DataError(f"corrupt table {path}: expected a JSON list of records")
-        required = _REQUIRED_FIELDS[name]
-        index: dict[str, dict[str, Any]] = {}
-        for i, rec in enumerate(records):
-            if not isinstance(rec, dict):
-                raise DataError(f"corrupt table {path}: record {i} is not an object")
-            missing = [k for k in required if k not in rec]
-            if missing:
-                raise DataError(f"corrupt table {path}: record {i} lacks field(s) {', '.join(missing)}")
-            index[rec["token"]] = rec
-        self._tables[name] = records
-        self._index[name] = index
-
-    def _build_reverse_index(self) -> None:
-        # sample['data'] from key frames only, sample['anns'] in annotation file order (devkit semantics).
-        self._sample_data: dict[str, dict[str, str]] = {t: {} for t in self._index["sample"]}
-        self._sample_anns: dict[str, list[str]] = {t: [] for t in self._index["sample"]}
-        self._sd_channel: dict[str, str] = {}
-        for sd in self._tables["sample_data"]:
-            cs = self.get("calibrated_sensor", sd["calibrated_sensor_token"], referrer="sample_data")
-            sensor = self.get("sensor", cs["sensor_token"], referrer="calibrated_sensor")
-            self._sd_channel[sd["token"]] = sensor["channel"]
-            if sd["is_key_frame"]:
-                if sd["sample_token"] not in self._sample_data:
-                    raise DataError(f"corrupt table {self.table_path('sample_data')}: record {sd['token']} refers "
-                                    f"to unknown sample {sd['sample_token']}")
-                self._sample_data[sd["sample_token"]][sensor["channel"]] = sd["token"]
-        for ann in self._tables["sample_annotation"]:
-            if ann["sample_token"] not in self._sample_anns:
-                raise DataError(f"corrupt table {self.table_path('sample_annotation')}: record {ann['token']} "
-                                f"refers to unknown sample {ann['sample_token']}")
-            self._sample_anns[ann["sample_token"]].append(ann["token"])
-
-    # -- access ------------------------------------------------------------------------------------------------
-
-    def table(self, name: str) -> list[dict[str, Any]]:
-        """All records of a table, in file order."""
-        return self._tables[name]
-
-    def get(self, table: str, token: str, referrer: str | None = None) -> dict[str, Any]:
-        """Record of ``table`` with ``token``; raises DataError naming the table file if absent."""
-        try:
-            return self._index[table][token]
-        except KeyError:
-            via = f" (referenced from {self.table_path(referrer).name})" if referrer else ""
-            raise DataError(f"corrupt table {self.table_path(table)}: no record with token {token!r}{via}") from None
+    def _missing(self, table: str, token: str, referrer: str | None) -> DataError:
+        via = f" (referenced from {self.table_path(referrer).name})" if referrer else ""
+        return DataError(f"corrupt table {self.table_path(table)}: no record with token {token!r}{via}")
 
     def sample_data_token(self, sample_token: str, channel: str) -> str:
         """Token of the key-frame sample_data of ``channel`` for a sample (devkit ``sample['data'][channel]``)."""
         try:
-            return self._sample_data[sample_token][channel]
+            return self._keyframes(sample_token)[channel]
         except KeyError:
             raise DataError(f"corrupt table {self.table_path('sample_data')}: sample {sample_token} has no "
                             f"key frame for channel {channel}") from None
@@ -283,15 +249,12 @@ class NuScenesTables:
     def channels_of(self, sample_token: str) -> dict[str, str]:
         """``sample['data']``: channel -> key-frame sample_data token."""
         self.get("sample", sample_token)
-        return dict(self._sample_data[sample_token])
+        return dict(self._keyframes(sample_token))
 
     def annotation_tokens(self, sample_token: str) -> list[str]:
         """``sample['anns']`` (file order)."""
         self.get("sample", sample_token)
-        return list(self._sample_anns[sample_token])
-
-    def channel_of_sample_data(self, sd_token: str) -> str:
-        return self._sd_channel[sd_token]
+        return list(self._annotations(sample_token))
 
     def ego_pose_of(self, sd_token: str) -> dict[str, Any]:
         sd = self.get("sample_data", sd_token)
@@ -363,7 +326,7 @@ class NuScenesTables:
 
     def scenes_of_split(self, split: str | None) -> list[str]:
         """Scene tokens (table order) belonging to ``split`` (all scenes if None)."""
-        scenes = self._tables["scene"]
+        scenes = self.table("scene")
         if split is None:
             return [s["token"] for s in scenes]
         splits = self.splits()
@@ -372,6 +335,93 @@ class NuScenesTables:
                             f"{self.table_root / SPLITS_FILE} (known: {', '.join(sorted(splits))})")
         names = set(splits[split])
         return [s["token"] for s in scenes if s["name"] in names]
+
+
+def check_records(path: Path, records: Any, required: Sequence[str], offset: int = 0) -> None:
+    """DataError naming ``path`` unless ``records`` is a list of objects that all hold the ``required`` fields.
+
+    ``offset``: index of ``records[0]`` in the table (for the record numbers in the messages)."""
+    if not isinstance(records, list):
+        raise DataError(f"corrupt table {path}: expected a JSON list of records")
+    for i, rec in enumerate(records, start=offset):
+        if not isinstance(rec, dict):
+            raise DataError(f"corrupt table {path}: record {i} is not an object")
+        missing = [k for k in required if k not in rec]
+        if missing:
+            raise DataError(f"corrupt table {path}: record {i} lacks field(s) {', '.join(missing)}")
+
+
+class NuScenesTables(TableReader):
+    """The nuScenes tables of one version directory read into memory, with the devkit's token indexes and reverse
+    indexes (the plain reader; :func:`beverse.data.index.open_tables` serves the same from an on-disk index).
+
+    Args:
+        dataroot: dataset root (contains ``<version>/``, ``samples/``, ``maps/``).
+        version: version directory name (any string, e.g. ``v1.0-mini``).
+    """
+
+    def __init__(self, dataroot: str | Path, version: str) -> None:
+        self.dataroot = Path(dataroot)
+        self.version = version
+        self.table_root = self.dataroot / version
+        if not self.table_root.is_dir():
+            raise DataError(f"missing table directory: {self.table_root}")
+        self._tables: dict[str, list[dict[str, Any]]] = {}
+        self._index: dict[str, dict[str, dict[str, Any]]] = {}
+        for name in TABLE_NAMES:
+            self._load_table(name)
+        if not self._tables["map"]:
+            raise DataError(f"corrupt table {self.table_path('map')}: the map table is empty")
+        self._build_reverse_index()
+
+    # -- loading -----------------------------------------------------------------------------------------------
+
+    def _load_table(self, name: str) -> None:
+        path = self.table_path(name)
+        records = load_json(path)
+        check_records(path, records, REQUIRED_FIELDS[name])
+        self._tables[name] = records
+        self._index[name] = {rec["token"]: rec for rec in records}
+
+    def _build_reverse_index(self) -> None:
+        # sample['data'] from key frames only, sample['anns'] in annotation file order (devkit semantics).
+        self._sample_data: dict[str, dict[str, str]] = {t: {} for t in self._index["sample"]}
+        self._sample_anns: dict[str, list[str]] = {t: [] for t in self._index["sample"]}
+        self._sd_channel: dict[str, str] = {}
+        for sd in self._tables["sample_data"]:
+            cs = self.get("calibrated_sensor", sd["calibrated_sensor_token"], referrer="sample_data")
+            sensor = self.get("sensor", cs["sensor_token"], referrer="calibrated_sensor")
+            self._sd_channel[sd["token"]] = sensor["channel"]
+            if sd["is_key_frame"]:
+                if sd["sample_token"] not in self._sample_data:
+                    raise DataError(f"corrupt table {self.table_path('sample_data')}: record {sd['token']} refers "
+                                    f"to unknown sample {sd['sample_token']}")
+                self._sample_data[sd["sample_token"]][sensor["channel"]] = sd["token"]
+        for ann in self._tables["sample_annotation"]:
+            if ann["sample_token"] not in self._sample_anns:
+                raise DataError(f"corrupt table {self.table_path('sample_annotation')}: record {ann['token']} "
+                                f"refers to unknown sample {ann['sample_token']}")
+            self._sample_anns[ann["sample_token"]].append(ann["token"])
+
+    # -- access ------------------------------------------------------------------------------------------------
+
+    def table(self, name: str) -> list[dict[str, Any]]:
+        return self._tables[name]
+
+    def get(self, table: str, token: str, referrer: str | None = None) -> dict[str, Any]:
+        try:
+            return self._index[table][token]
+        except KeyError:
+            raise self._missing(table, token, referrer) from None
+
+    def _keyframes(self, sample_token: str) -> dict[str, str]:
+        return self._sample_data[sample_token]
+
+    def _annotations(self, sample_token: str) -> list[str]:
+        return self._sample_anns[sample_token]
+
+    def channel_of_sample_data(self, sd_token: str) -> str:
+        return self._sd_channel[sd_token]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -454,7 +504,7 @@ def depth_path_for(dataroot: Path, channel: str, image_filename: str) -> Path | 
     return None
 
 
-def _camera_intrinsic(tables: NuScenesTables, cs: dict[str, Any]) -> np.ndarray:
+def _camera_intrinsic(tables: TableReader, cs: dict[str, Any]) -> np.ndarray:
     k = np.asarray(cs["camera_intrinsic"], dtype=np.float64)
     if k.shape != (3, 3):
         raise DataError(f"corrupt calibration in {tables.table_path('calibrated_sensor')}: record {cs['token']} "
@@ -465,7 +515,7 @@ def _camera_intrinsic(tables: NuScenesTables, cs: dict[str, Any]) -> np.ndarray:
     return k
 
 
-def _pose(tables: NuScenesTables, rec: dict[str, Any], table: str) -> np.ndarray:
+def _pose(tables: TableReader, rec: dict[str, Any], table: str) -> np.ndarray:
     try:
         t = np.asarray(rec["translation"], dtype=np.float64).reshape(3)
         q = np.asarray(rec["rotation"], dtype=np.float64).reshape(4)
@@ -476,7 +526,7 @@ def _pose(tables: NuScenesTables, rec: dict[str, Any], table: str) -> np.ndarray
         raise DataError(f"corrupt {table} record {rec.get('token')} in {tables.table_path(table)}: {exc}") from exc
 
 
-def build_sample_info(tables: NuScenesTables, sample_token: str,
+def build_sample_info(tables: TableReader, sample_token: str,
                       camera_names: Iterable[str] = CAMERA_NAMES,
                       class_names: Sequence[str] = CLASS_NAMES) -> SampleInfo:
     """The info of one keyframe with mmdet3d-converter semantics (docs/PAPER_TO_CODE.md §7.1).
