@@ -3,7 +3,8 @@
 * (a) no tracked text file refers to the sibling folder the project was once developed beside;
 * (b) every ``PAPER_TO_CODE.md §x.y`` reference names a numbered section heading of ``docs/PAPER_TO_CODE.md``;
 * (c) every ``QUIRKS.md #n`` reference names a numbered quirk heading of ``docs/QUIRKS.md``;
-* (d) every ``tests/<file>.py::<test>`` that the docs name as the test of something exists.
+* (d) every ``tests/<file>.py::<test>`` that the docs name as the test of something exists;
+* (e) every module / class / function / file the two docs name (dotted or path, in backticks) exists.
 
 Files are the tracked ones (``git ls-files``) when git is available, else a walk of the tree.
 """
@@ -133,3 +134,39 @@ def test_tests_named_in_the_docs_exist() -> None:
         if not path.is_file() or not re.search(rf"^def {test}\(", path.read_text(encoding="utf-8"), re.M):
             bad.append(f"{file}::{test}")
     assert not bad, "tests named in docs/ that do not exist:\n" + "\n".join(bad)
+
+
+DOTTED = re.compile(r"`((?:beverse|viewers|app|bench)\.[\w.]+)`")
+REPO_PATH = re.compile(r"`((?:beverse|viewers|app|bench|tests|docs|sample_data)/[\w./-]*)`")
+
+
+def _resolve(dotted: str) -> object:
+    """Import the longest importable module prefix of ``dotted`` and walk the rest as attributes."""
+    import importlib
+
+    parts = dotted.split(".")
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ImportError:
+            continue
+        for name in parts[i:]:
+            obj = getattr(obj, name)
+        return obj
+    raise ImportError(dotted)
+
+
+def test_code_names_in_the_docs_exist() -> None:
+    """Modules, classes and functions that docs/PAPER_TO_CODE.md and docs/QUIRKS.md name by dotted path or file path
+    exist (a rename must update the docs)."""
+    text = PAPER_TO_CODE.read_text(encoding="utf-8") + QUIRKS.read_text(encoding="utf-8")
+    dotted, paths = set(DOTTED.findall(text)), set(REPO_PATH.findall(text))
+    assert len(dotted) > 40 and len(paths) > 30
+    bad = []
+    for name in sorted(dotted):
+        try:
+            _resolve(name)
+        except (ImportError, AttributeError) as exc:
+            bad.append(f"{name}: {exc}")
+    bad += [p for p in sorted(paths) if not (ROOT / p.rstrip("/")).exists()]
+    assert not bad, "names in docs/ that no longer exist:\n" + "\n".join(bad)
