@@ -28,9 +28,6 @@ THIS = Path(__file__).resolve()
 FORBIDDEN = ("../" + "shared", "shared" + "/spec", "/work/" + "shared")
 TEXT_SUFFIXES = {".py", ".md", ".txt", ".toml", ".cfg", ".ini", ".yaml", ".yml", ".json", ".jsonl", ".html", ".js",
                  ".css", ".sh", ".tsv", ".gitignore", ""}
-# README.md still names the old manifest location (lines "The official manifests ..."); it is the lead's file and
-# is fixed there. Remove this exemption together with that fix.
-PENDING_OUTSIDE_REFERENCES = {"README.md"}
 SKIP_DIRS = {".git", ".venv", "__pycache__", ".pytest_cache", "node_modules", "build", "out", "recordings"}
 
 _NUM = r"\d+(?:\.\d+)?"
@@ -96,7 +93,7 @@ def test_reference_parsers_on_known_strings() -> None:
 def test_no_file_refers_outside_the_repository(texts: dict[Path, str]) -> None:
     bad = [f"{path.relative_to(ROOT)}:{n}: {line.strip()}"
            for path, text in texts.items()
-           if path != THIS and str(path.relative_to(ROOT)) not in PENDING_OUTSIDE_REFERENCES
+           if path != THIS
            for n, line in enumerate(text.splitlines(), 1) if any(p in line for p in FORBIDDEN)]
     assert not bad, "references to files outside the repository:\n" + "\n".join(bad)
 
