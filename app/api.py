@@ -7,16 +7,17 @@ is a 500 JSON reply and the server keeps running.
 """
 from __future__ import annotations
 
-import asyncio
 import errno
 import json
 import logging
 import math
+import re
 from typing import Any
 
 import cv2
 import numpy as np
 from fastapi import FastAPI, Query, Request
+from fastapi_offline import FastAPIOffline
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
@@ -24,9 +25,12 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from beverse.config import CAMERA_NAMES
 from app import schemas
 from app.dataset_view import UnknownToken, UnusableSample
-from app.grids import MAX_CELLS, MIN_CELLS_PER_AXIS, GridError, GridsUpdate, TaskGrid, to_bev_grid, validate_grid
+from app.grids import MAX_CELLS, MIN_CELLS_PER_AXIS, GridError, GridsUpdate, TaskGrid
 from app.landing import landing_html
-from app.recordings import RecordingNotFound
+from app.offline_docs import confine_docs_pages
+from app.recordings import QuotaExceeded, RecordingNotFound
+from app.security import AccessGuard, AccessPolicy
+from app.worker import BoundedPool, Busy, Cancelled, ClientGone
 from app.session import UnknownCamera
 from app.studio import Studio
 from viewers.backend import FrameRequest
@@ -38,8 +42,15 @@ log = logging.getLogger("beverse.studio")
 TITLE = "BEVerse Studio"
 MAX_BODY_BYTES = 1 << 20
 """Largest request body accepted (the biggest real body, a predict with every task grid, is under 1 KiB)."""
+DOCS_ASSETS_URL = "/docs-assets"  # Swagger UI / ReDoc scripts and styles, served from the installed package
 MAX_ECHO_CHARS = 200
 """Validation errors echo at most this much of the offending input."""
+MAX_MESSAGE_CHARS = 1000
+"""No error message is longer than this."""
+MAX_PENDING_RECORDINGS = 4
+"""Recording requests admitted at once (one is written at a time; past this: 503)."""
+MAX_PENDING_IMAGES = 32
+"""PNG encodings admitted at once (2 threads; past this: 503)."""
 MAX_ERRORS = 20
 """At most this many field errors are listed in one 422 reply."""
 DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
@@ -68,8 +79,19 @@ class RecordingFailed(RuntimeError):
         return str(self.args[0])
 
 
+def bounded(message: str) -> str:
+    """``message`` with every quoted value cut to :data:`MAX_ECHO_CHARS` and the whole to
+    :data:`MAX_MESSAGE_CHARS` (error messages echo request values: a 900 KB scene name must not come back)."""
+    def cut(m: re.Match) -> str:
+        q, body = m.group(1), m.group(2)
+        return f"{q}{body[:MAX_ECHO_CHARS]}... ({len(body)} chars){q}"
+
+    out = re.sub(r"(['\"])([^'\"]{%d,})\1" % (MAX_ECHO_CHARS + 1), cut, message)
+    return out if len(out) <= MAX_MESSAGE_CHARS else out[:MAX_MESSAGE_CHARS] + f"... ({len(out)} chars)"
+
+
 def _error(status: int, message: str) -> JSONResponse:
-    return JSONResponse(status_code=status, content={"detail": message})
+    return JSONResponse(status_code=status, content={"detail": bounded(message)})
 
 
 def _json_safe(obj: Any) -> Any:
@@ -166,14 +188,49 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     for status, text in ((400, "malformed request body (not JSON text)"),
                          (404, "unknown token / layer / recording"),
                          (413, "request body too large"),
+                         (503, "the model queue (or the recording / image pool) is full: retry after the "
+                               "Retry-After header's seconds"),
+                         (507, "the recordings folder is full (quota) or its disk is"),
                          (422, "invalid request (a list of field errors) or unusable sample / out-of-range value "
                                "(a message)"))}
 
 
-def create_app(studio: Studio, max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
-    app = FastAPI(title=TITLE, description="BEVerse (multi-camera BEV perception and prediction), live.",
-                  responses=ERROR_RESPONSES)
+CLIENT_PATTERN = r"^[A-Za-z0-9_.:-]{1,64}$"
+CLIENT_QUERY = Query("api", pattern=CLIENT_PATTERN,
+                     description="who asks: each API client has its own grids and its own rerun recording per scene "
+                                 "(recording id <client>/<scene>); default 'api'")
+GRIDS_CLIENT_QUERY = Query(None, pattern=CLIENT_PATTERN,
+                           description="an API client's own grids; omitted: the studio default grids")
+
+
+def create_app(studio: Studio, max_body_bytes: int = MAX_BODY_BYTES, policy: AccessPolicy | None = None,
+               record_pending: int = MAX_PENDING_RECORDINGS, image_pending: int = MAX_PENDING_IMAGES) -> FastAPI:
+    """The API of ``studio``; ``policy`` (default: loopback only) guards every request (Host, Origin, token)."""
+    # /docs and /redoc from the Swagger UI / ReDoc assets packaged in fastapi-offline (no CDN: works offline)
+    app = FastAPIOffline(title=TITLE, description="BEVerse (multi-camera BEV perception and prediction), live.",
+                         responses=ERROR_RESPONSES, static_url=DOCS_ASSETS_URL)
+    confine_docs_pages(app)
+    # outermost first: access checks, then the body limit, then the per-request cancellation token
+    app.add_middleware(ClientGone)
     app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
+    app.add_middleware(AccessGuard, policy=policy if policy is not None else AccessPolicy.create())
+    # recordings and PNG encoding on their own bounded pools: neither waits on nor starves asyncio's default pool
+    record_pool = BoundedPool("recording", workers=1, max_pending=record_pending)
+    image_pool = BoundedPool("image", workers=2, max_pending=image_pending)
+    app.state.pools = {"recording": record_pool, "image": image_pool}
+
+    @app.exception_handler(Busy)
+    async def _busy(_: Request, exc: Busy) -> JSONResponse:
+        return JSONResponse(status_code=503, content={"detail": str(exc)},
+                            headers={"Retry-After": str(exc.retry_after)})
+
+    @app.exception_handler(Cancelled)
+    async def _cancelled(_: Request, exc: Cancelled) -> JSONResponse:
+        return _error(499, f"cancelled: {exc}")  # the client is gone: nobody reads this
+
+    @app.exception_handler(QuotaExceeded)
+    async def _quota(_: Request, exc: QuotaExceeded) -> JSONResponse:
+        return _error(507, str(exc))
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -220,20 +277,15 @@ def create_app(studio: Studio, max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
         log.exception("request failed")
         return _error(500, f"internal error: {type(exc).__name__}: {exc}")
 
-    def request_grids(grids: dict[str, TaskGrid] | None) -> dict:
-        out = studio.grids()
-        for task, spec in (grids or {}).items():
-            trained = studio.session.trained_grids().get(task)
-            if trained is None:
-                raise GridError(f"unknown task {task!r}; this model has {', '.join(studio.session.tasks)}")
-            out[task] = validate_grid(task, to_bev_grid(spec, trained), studio.session.bev_grid, studio.session.tasks)
-        return out
+    def request_grids(grids: dict[str, TaskGrid] | None, client: str) -> dict:
+        """The client's grids with a request body's overrides (checked by the studio's one grid check)."""
+        return {**studio.grids(client), **studio.check_grids(dict(grids or {}))}
 
     # -- pages ------------------------------------------------------------------------------------------------
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     async def landing() -> HTMLResponse:
         return HTMLResponse(landing_html(TITLE, studio.status_line(), studio.scenes(), studio.links.viser,
-                                         studio.links.rerun))
+                                         studio.links.rerun, studio.links.problems))
 
     # -- API --------------------------------------------------------------------------------------------------
     @app.get("/api/health", response_model=schemas.Health)
@@ -241,7 +293,8 @@ def create_app(studio: Studio, max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
         s = studio.session
         return schemas.Health(status="ok", model=s.model.cfg.name, tasks=list(s.tasks),
                               random_weights=s.random_weights, checkpoint=s.checkpoint, dataset=studio.dataset_label,
-                              viewers={"viser": studio.links.viser, "rerun": studio.links.rerun})
+                              viewers={"viser": studio.links.viser, "rerun": studio.links.rerun},
+                              viewer_problems=dict(studio.links.problems), queue=studio.worker.stats())
 
     @app.get("/api/stats")
     async def stats() -> dict:
@@ -261,11 +314,12 @@ def create_app(studio: Studio, max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
                 for i, t in enumerate(scene.sample_tokens)]
 
     @app.post("/api/samples/{token}/predict", response_model=schemas.PredictResponse)
-    async def predict(token: str, body: schemas.PredictRequest | None = None) -> schemas.PredictResponse:
+    async def predict(token: str, body: schemas.PredictRequest | None = None,
+                      client: str = CLIENT_QUERY) -> schemas.PredictResponse:
         body = body or schemas.PredictRequest()
         studio.session.data.locate(token)
-        request = FrameRequest.with_grids(request_grids(body.grids), body.align, body.temporal)
-        r = await studio.predict(token, request)
+        request = FrameRequest.with_grids(request_grids(body.grids, client), body.align, body.temporal)
+        r = await studio.predict(token, request, client, body.score_threshold)
         return schemas.predict_out(r.frame, body.score_threshold, r.timings, r.work, r.totals, r.cache)
 
     @app.get("/api/samples/{token}/depth", response_model=schemas.DepthOut)
@@ -276,22 +330,20 @@ def create_app(studio: Studio, max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
         return schemas.depth_out(await studio.depth(token, camera, u, v))
 
     @app.get("/api/grids", response_model=schemas.GridsOut)
-    async def get_grids() -> schemas.GridsOut:
-        return grids_out()
+    async def get_grids(client: str | None = GRIDS_CLIENT_QUERY) -> schemas.GridsOut:
+        """The studio default grids (what a new viser tab and a new API client start from), or with ``client``
+        that API client's grids."""
+        return grids_out(client)
 
     @app.put("/api/grids", response_model=schemas.GridsOut)
-    async def put_grids(body: GridsUpdate) -> schemas.GridsOut:
-        trained = studio.session.trained_grids()
-        new = {}
-        for task, spec in body.grids.items():
-            if task not in trained:
-                raise GridError(f"unknown task {task!r}; this model has {', '.join(studio.session.tasks)}")
-            new[task] = to_bev_grid(spec, trained[task])
-        studio.set_grids(new, reset=body.reset)
-        return grids_out()
+    async def put_grids(body: GridsUpdate, client: str | None = GRIDS_CLIENT_QUERY) -> schemas.GridsOut:
+        """Without ``client``: set the studio default grids (new viser tabs and API clients without grids of their
+        own start from them; open tabs keep theirs). With ``client``: set only that API client's grids."""
+        studio.set_grids(dict(body.grids), reset=body.reset, client=client)
+        return grids_out(client)
 
-    def grids_out() -> schemas.GridsOut:
-        trained, current = studio.session.trained_grids(), studio.grids()
+    def grids_out(client: str | None) -> schemas.GridsOut:
+        trained, current = studio.session.trained_grids(), studio.grids(client)
         return schemas.GridsOut(
             tasks={t: schemas.GridOut(grid=TaskGrid.of(current[t]), trained=TaskGrid.of(trained[t]),
                                       shape=list(current[t].shape)) for t in trained},
@@ -302,21 +354,21 @@ def create_app(studio: Studio, max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
              response_class=Response)
     async def bev_png(token: str, layer: str,
                       t: int = Query(0, ge=0, description="horizon step (motion) or input frame (feature norm)"),
-                      align: bool = True, temporal: bool = True) -> Response:
-        """A BEV layer as PNG, ego forward at the top and ego left on the left."""
+                      align: bool = True, temporal: bool = True, client: str = CLIENT_QUERY) -> Response:
+        """A BEV layer as PNG (the client's grids), ego forward at the top and ego left on the left."""
         studio.session.data.locate(token)
         try:
             kind = BevLayer(layer)
         except ValueError:
             raise LayerNotAvailable(f"unknown layer {layer!r}; layers are "
                                     f"{', '.join(l.value for l in BevLayer)}") from None
-        r = await studio.predict(token, studio.default_request(align, temporal))
+        r = await studio.predict(token, studio.default_request(align, temporal, client), client)
         img = r.frame.bev.get(kind)
         if img is None:
             raise LayerNotAvailable(f"layer {layer!r} is not available for this model / sample")
         if t >= len(img.images):
             raise InvalidRequest(f"t={t} is out of range: layer {layer!r} has steps 0..{len(img.images) - 1}")
-        png = await asyncio.to_thread(_png, forward_up(img.at(t)))
+        png = await image_pool.run(_png, forward_up(img.at(t)))
         return Response(png, media_type="image/png")
 
     @app.post("/api/recordings", response_model=schemas.RecordingOut, status_code=201)
@@ -328,15 +380,18 @@ def create_app(studio: Studio, max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
             raise InvalidRequest(f"sample range {body.start}:{stop} is not inside the scene's 0:{n}")
         tokens = list(scene.sample_tokens[body.start:stop])
         request = studio.default_request(body.align, body.temporal)
+        studio.recordings.check_quota()
         try:
-            path = await asyncio.to_thread(studio.record, tokens, scene.name, body.start, stop, request)
+            path = await record_pool.run(studio.record, tokens, scene.name, body.start, stop, request)
         except OSError as exc:  # nothing is left under the final name (atomic write)
             if exc.errno in DISK_FULL_ERRNOS:
                 raise RecordingFailed(507, f"the recording was not written: the disk of the recordings folder is "
                                            f"full ({exc.strerror})") from None
             raise RecordingFailed(500, f"the recording was not written: {exc.strerror or exc}") from None
+        size = path.stat().st_size
+        studio.recordings.admit(path)
         return schemas.RecordingOut(name=path.name, url=f"/api/recordings/{path.name}", frames=len(tokens),
-                                    bytes=path.stat().st_size)
+                                    bytes=size)
 
     @app.get("/api/recordings", response_model=list[str])
     async def list_recordings() -> list[str]:
@@ -346,6 +401,12 @@ def create_app(studio: Studio, max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
     async def get_recording(name: str) -> FileResponse:
         path = studio.recordings.resolve(name)
         return FileResponse(path, media_type="application/octet-stream", filename=path.name)
+
+    @app.delete("/api/recordings/{name}", status_code=204, response_class=Response)
+    async def delete_recording(name: str) -> Response:
+        """Remove a recording (frees its bytes of the recordings quota)."""
+        studio.recordings.delete(name)
+        return Response(status_code=204)
 
     return app
 

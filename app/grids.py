@@ -102,3 +102,18 @@ def validate_grid(task: str, grid: BEVGrid, trained_bev: BEVGrid, known_tasks: t
         raise GridError(f"{task}: {nx} x {ny} = {total} cells would need about {mib:.0f} MiB of decoder memory; "
                         f"the limit is {MAX_CELLS} cells (use a coarser step or a smaller range)")
     return grid
+
+
+def check_grids(grids: "dict[str, BEVGrid | TaskGrid]", trained: dict[str, BEVGrid], trained_bev: BEVGrid
+                ) -> dict[str, BEVGrid]:
+    """The one grid check of the studio (API bodies, ``PUT /api/grids``, viser sliders): every task grid validated
+    (all or nothing) -> ``{task: BEVGrid}``; a :class:`TaskGrid` takes its z range from the trained grid. Raises
+    :class:`GridError` naming the first task at fault."""
+    tasks = tuple(trained)
+    out: dict[str, BEVGrid] = {}
+    for task, spec in grids.items():
+        if task not in trained:
+            raise GridError(f"unknown task {task!r}; this model has {', '.join(tasks)}")
+        grid = to_bev_grid(spec, trained[task]) if isinstance(spec, TaskGrid) else spec
+        out[task] = validate_grid(task, grid, trained_bev, tasks)
+    return out

@@ -1,24 +1,32 @@
-"""The studio: model session on its worker thread, server-wide grid settings, live rerun stream, recordings.
+"""The studio: model session on its worker thread, per-client state, per-client rerun recordings, recordings.
 
 Implements :class:`viewers.backend.StudioBackend` for the viser viewer (blocking calls) and offers ``async``
 twins for the HTTP API.
+
+Clients. Every viser tab (``viser-<id>``) and every API client (named by the ``client`` query parameter, default
+``api``) has its own grids and switches and its own rerun recording per scene (recording id ``<client>/<scene>``),
+so no one sees another's experiment. The **studio default grids** (``PUT /api/grids`` without ``client``) are what
+a new viser tab and an API client that never set its own grids start from; ``PUT /api/grids?client=NAME`` sets
+only NAME's grids. Grids are checked in one place, :func:`app.grids.check_grids`.
 """
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 from beverse.config import BEVGrid
-from app.grids import validate_grid
+from app.grids import TaskGrid, check_grids
 from app.recordings import RecordingStore
 from app.session import ModelSession, PredictResult
-from app.worker import ModelWorker
+from app.worker import DEFAULT_MAX_PENDING, ModelWorker, ResultMemo, job_cancelled, replayed
 from viewers.backend import FrameRequest, SceneSummary
 from viewers.frame import DepthProbe, StudioFrame
 from viewers.record import write_recording
 from viewers.rerun_live import RerunLive
+from viewers.rerun_stream import RerunPublisher, grpc_recordings
 
 
 @dataclass
@@ -27,48 +35,94 @@ class ViewerLinks:
 
     viser: str | None = None
     rerun: str | None = None
+    problems: dict[str, str] = field(default_factory=dict)
+    """Why a viewer is not running (viewer name -> reason: rerun's own stderr, the port that clashed)."""
+
+
+DEFAULT_CLIENT = "api"
+"""The API client of a request without ``client``."""
+MAX_API_CLIENTS = 64
+"""API clients whose grids are kept (least recently used forgotten first: they fall back to the default)."""
 
 
 class Studio:
     def __init__(self, session: ModelSession, recordings: RecordingStore, live: RerunLive | None = None,
-                 links: ViewerLinks | None = None, dataset_label: str = "") -> None:
+                 links: ViewerLinks | None = None, dataset_label: str = "",
+                 max_pending: int = DEFAULT_MAX_PENDING) -> None:
         self.session = session
-        self.worker = ModelWorker()
+        self.worker = ModelWorker(max_pending)
+        session.cancelled = job_cancelled  # stage boundaries stop work whose HTTP client went away
+        self.memo = ResultMemo()
         self.recordings = recordings
         self.live = live
         self.links = links or ViewerLinks()
         self.dataset_label = dataset_label
-        self._grids: dict[str, BEVGrid] = {}
+        self._grids: dict[str, BEVGrid] = {}  # studio default overrides (on top of the trained grids)
+        self._client_grids: OrderedDict[str, dict[str, BEVGrid]] = OrderedDict()  # API clients' own overrides
         self._grids_lock = threading.Lock()
         self._record_lock = threading.Lock()
+        self.publisher: RerunPublisher | None = (RerunPublisher(grpc_recordings(live.grpc_url))
+                                                 if live is not None else None)
 
-    # -- grids (server default for API predictions) -----------------------------------------------------------
-    def grids(self) -> dict[str, BEVGrid]:
-        with self._grids_lock:
-            return {**self.session.trained_grids(), **self._grids}
+    # -- grids: the studio default and each API client's own ---------------------------------------------------
+    def check_grids(self, grids: dict[str, BEVGrid | TaskGrid]) -> dict[str, BEVGrid]:
+        """Validated ``{task: BEVGrid}`` (all or nothing); raises :class:`app.grids.GridError`."""
+        return check_grids(grids, self.session.trained_grids(), self.session.bev_grid)
 
-    def set_grids(self, grids: dict[str, BEVGrid], reset: bool = False) -> dict[str, BEVGrid]:
-        """Validate all, then apply (all or nothing); raises :class:`app.grids.GridError`."""
-        for task, g in grids.items():
-            validate_grid(task, g, self.session.bev_grid, self.session.tasks)
+    def grids(self, client: str | None = None) -> dict[str, BEVGrid]:
+        """Every task's grid: the studio default (``client`` None), or that API client's own grids (the default
+        for the tasks it did not set, all of it for a client that never set any)."""
         with self._grids_lock:
+            own = self._client_grids.get(client, {}) if client is not None else {}
+            return {**self.session.trained_grids(), **self._grids, **own}
+
+    def set_grids(self, grids: dict[str, BEVGrid | TaskGrid], reset: bool = False,
+                  client: str | None = None) -> dict[str, BEVGrid]:
+        """Validate all, then apply (all or nothing) to the studio default or to ``client``'s grids; ``reset``
+        first drops the previous overrides (the default returns to the trained grids, a client to the default).
+        Raises :class:`app.grids.GridError`."""
+        checked = self.check_grids(grids)
+        with self._grids_lock:
+            if client is None:
+                target = self._grids
+            else:
+                target = self._client_grids.setdefault(client, {})
+                self._client_grids.move_to_end(client)
+                while len(self._client_grids) > MAX_API_CLIENTS:
+                    self._client_grids.popitem(last=False)
             if reset:
-                self._grids.clear()
-            self._grids.update(grids)
-        return self.grids()
+                target.clear()
+            target.update(checked)
+        return self.grids(client)
 
-    def default_request(self, align: bool = True, temporal: bool = True) -> FrameRequest:
-        return FrameRequest.with_grids(self.grids(), align, temporal)
+    def default_request(self, align: bool = True, temporal: bool = True, client: str | None = None) -> FrameRequest:
+        return FrameRequest.with_grids(self.grids(client), align, temporal)
+
+    def publish(self, client: str, frame: StudioFrame, score_threshold: float = 0.3) -> None:
+        """Queue ``frame`` for ``client``'s own rerun recording (non-blocking; logged on the publisher thread)."""
+        if self.publisher is not None:
+            self.publisher.publish(client, frame, score_threshold)
+
+    def forget(self, client: str) -> None:
+        if self.publisher is not None:
+            self.publisher.forget(client)
 
     # -- model calls ------------------------------------------------------------------------------------------
     def _predict(self, token: str, request: FrameRequest) -> PredictResult:
         result = self.session.predict(token, request)
-        if self.live is not None:
-            self.live.log(result.frame)
+        self.memo.put((token, request), result)
         return result
 
-    async def predict(self, token: str, request: FrameRequest) -> PredictResult:
-        return await self.worker.run(self._predict, token, request)
+    async def predict(self, token: str, request: FrameRequest, client: str = DEFAULT_CLIENT,
+                      score_threshold: float = 0.3) -> PredictResult:
+        """The frame of ``token`` for ``request`` (on the worker), then queued for ``client``'s rerun recording."""
+        cached = self.memo.get((token, request))
+        if cached is not None:  # a finished answer: served at once, never queued behind model work
+            result = replayed(cached, self.session)
+        else:
+            result = await self.worker.run(self._predict, token, request)
+        self.publish(client, result.frame, score_threshold)
+        return result
 
     async def depth(self, token: str, camera: str, u: float, v: float) -> DepthProbe:
         return await self.worker.run(self.session.depth_probe, token, camera, u, v)
@@ -89,14 +143,17 @@ class Studio:
         return self.session.data.scenes()
 
     def frame(self, token: str, request: FrameRequest) -> StudioFrame:
+        """The frame (the viewer publishes it to its own recording itself)."""
         return self.worker.call(self._predict, token, request).frame
 
     def depth_probe(self, token: str, camera: str, u: float, v: float) -> DepthProbe:
         return self.worker.call(self.session.depth_probe, token, camera, u, v)
 
     def validate_grids(self, grids: dict[str, BEVGrid]) -> None:
-        for task, g in grids.items():
-            validate_grid(task, g, self.session.bev_grid, self.session.tasks)
+        self.check_grids(grids)
+
+    def default_grids(self) -> dict[str, BEVGrid]:
+        return self.grids()
 
     def trained_grids(self) -> dict[str, BEVGrid]:
         return self.session.trained_grids()
@@ -110,6 +167,8 @@ class Studio:
         return f"{self.session.model.cfg.name} · {weights} · {self.dataset_label}"
 
     def close(self) -> None:
+        if self.publisher is not None:
+            self.publisher.close()
         if self.live is not None:
             self.live.stop()
         self.worker.shutdown()

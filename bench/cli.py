@@ -1,4 +1,4 @@
-"""``beverse bench {pool,future,e2e,viewer,load}``: benchmarks (not tests; timings are reported, never asserted).
+"""``beverse bench {pool,future,e2e,viewer,load,studio}``: benchmarks (not tests; timings are reported, never asserted).
 
 ``--json`` prints exactly one JSON object; ``--quick`` runs tiny sizes with one repetition (smoke tests).
 """
@@ -18,6 +18,8 @@ BENCHES = {
     "e2e": ("bench.e2e", "per-stage times, GFLOPs, streaming and single-task re-decode"),
     "viewer": ("bench.viewer", "build and push one frame to viser and rerun"),
     "load": ("bench.load", "16 concurrent clients against one studio API server: req/s, p50/p99, errors, RSS"),
+    "studio": ("bench.studio", "a fixed sequence of user actions through the real studio pipeline: grid change, "
+                               "sample step, display toggle and probe latencies"),
 }
 
 

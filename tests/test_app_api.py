@@ -64,7 +64,7 @@ def test_unknown_tokens_are_404(client):
     assert client.get("/api/samples/no-such-sample/bev/map_pred.png").status_code == 404
 
 
-def test_predict_content_and_streaming_counters(client):
+def test_predict_content_and_streaming_counters(client, server):
     first = client.post("/api/samples/sample-0-2/predict", json={"score_threshold": 0.3})
     assert first.status_code == 200
     j = first.json()
@@ -83,11 +83,13 @@ def test_predict_content_and_streaming_counters(client):
     assert {"image_encoder", "view_transformer", "temporal", "postprocess", "total"} <= set(j["timings"])
     assert j["grids"]["map"]["x"] == {"min": -30.0, "max": 30.0, "step": 0.3}
 
+    memo_hits = server.studio.memo.hits
     again = client.post("/api/samples/sample-0-2/predict", json={}).json()
     assert again["work"]["images_encoded"] == 0
     assert again["work"]["decoder_runs"] == {"map": 0, "3dod": 0, "motion": 0}
     assert again["work"]["temporal_runs"] == 0
-    assert again["cache"]["hits"] > j["cache"]["hits"]
+    # answered from the stage cache, or (same request) from the studio's memo of finished answers
+    assert again["cache"]["hits"] > j["cache"]["hits"] or server.studio.memo.hits == memo_hits + 1
 
     nxt = client.post("/api/samples/sample-0-3/predict", json={}).json()
     # the next keyframe re-uses the cached per-frame BEV of samples 1 and 2: only its own 6 images are encoded

@@ -80,8 +80,9 @@ def test_recording_content_blueprint_and_timelines(frames, tmp_path):
     reader = RrdReader(str(path))
     assert reader.blueprints(), "the studio blueprint is stored"
     summary = reader.store().summary()
-    for timeline in ("scene_time", "sample", "horizon"):
+    for timeline in ("sample", "horizon"):
         assert timeline in summary
+    assert "scene_time" not in summary, "one scene per recording on the sample timeline: no wall-clock gaps"
     verify = subprocess.run([rerun_executable(), "rrd", "verify", str(path)], capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr
     assert not list(path.parent.glob("*.tmp"))

@@ -1,5 +1,6 @@
 """The viser viewer against raw websocket clients (standing in for browser tabs): GUI controls and scene nodes
-arrive, moving the timestep / grid / probe sliders changes what the server sends, clients do not share state."""
+arrive, moving the timestep / grid / probe sliders changes what the server sends and nothing else (nodes are
+created once, then updated through their handles), clients do not share state."""
 from __future__ import annotations
 
 import numpy as np
@@ -62,6 +63,32 @@ def _last(client, name, start=0):
     return msgs[-1] if msgs else None
 
 
+def _props(client, name):
+    """The node's current props as the browser has them: its creation message with every later
+    ``SceneNodeUpdateMessage`` applied."""
+    props = None
+    for m in list(client.messages):
+        if m.get("name") != name:
+            continue
+        if _created(m):
+            props = dict(m["props"])
+        elif m.get("type") == "SceneNodeUpdateMessage" and props is not None:
+            props.update(m["updates"])
+    return props
+
+
+def _content_sent(client, start):
+    """Names of the nodes whose content (creation or property update, not visibility) was sent since ``start``."""
+    return {m["name"] for m in client.messages[start:]
+            if m.get("name") and (_created(m) or m.get("type") == "SceneNodeUpdateMessage")}
+
+
+def _changes(client, name, start):
+    """Messages since ``start`` that set ``name``'s content."""
+    return [m for m in client.messages[start:] if m.get("name") == name
+            and (_created(m) or m.get("type") == "SceneNodeUpdateMessage")]
+
+
 def test_viser_binds_loopback(studio_viser):
     _, vis = studio_viser
     assert vis.server.get_host() == "127.0.0.1"
@@ -83,7 +110,16 @@ def test_gui_controls_arrive(tab):
 
 
 def test_scene_nodes_arrive(tab):
-    client, _ = tab
+    client, view = tab
+    types = {m["name"]: m["type"] for m in client.messages if _created(m)}
+    # a hidden layer is created when first shown: the defaults show the predicted map and the motion instances
+    assert types["/bev/map_pred"] == types["/bev/motion_instances"] == "ImageMessage"
+    assert "/bev/det_heatmap" not in types and "/bev/map_gt" not in types
+    for label in ("det heatmap", "motion segmentation", "motion centerness", "motion flow",
+                  "BEV feature norm (present frame)"):
+        _change(client, view, label, True)
+    for mode in ("gt", "diff", "pred"):
+        _change(client, view, "map shows", mode)
     types = {m["name"]: m["type"] for m in client.messages if _created(m)}
     assert types["/ego/car"] == "GlbMessage"
     for cam in ("CAM_FRONT", "CAM_BACK_LEFT"):
@@ -98,20 +134,45 @@ def test_scene_nodes_arrive(tab):
     assert frustum["_image_data"] is not None  # the camera image rides on the frustum
     bev = _last(client, "/bev/map_pred")["props"]
     assert (bev["render_width"], bev["render_height"]) == (60.0, 30.0)
+    for label in ("det heatmap", "motion segmentation", "motion centerness", "motion flow",
+                  "BEV feature norm (present frame)"):
+        _change(client, view, label, False)
 
 
 def test_timestep_slider_changes_motion_layers_without_the_model(tab, studio_viser):
     client, view = tab
     studio, _ = studio_viser
+    _change(client, view, "motion centerness", True)  # shown: its node exists and is up to date
     predictions = studio.session.counters.predictions
-    before = _last(client, "/bev/motion_centerness")["props"]["_data"]
+    before = _props(client, "/bev/motion_centerness")["_data"]
     start = len(client.messages)
     _change(client, view, "future timestep", 3)
-    msg = client.wait_for(lambda m: _created(m) and m["name"] == "/bev/motion_centerness", start=start)
-    assert not np.array_equal(msg["props"]["_data"], before)
+    client.wait_for(lambda m: m.get("name") == "/bev/motion_centerness" and
+                    m.get("type") == "SceneNodeUpdateMessage", start=start)
+    assert not np.array_equal(_props(client, "/bev/motion_centerness")["_data"], before)
     assert view._view_state().timestep == 3
     assert studio.session.counters.predictions == predictions, "a display change does not run the model"
+    # only the time-dependent motion nodes were sent (visible ones): no camera, point cloud, box or map node
+    assert _content_sent(client, start) <= {"/bev/motion_centerness", "/bev/motion_instances", "/motion/now"}
+    assert not any(m.get("type") == "CameraFrustumMessage" for m in client.messages[start:])
     _change(client, view, "future timestep", 0)
+    _change(client, view, "motion centerness", False)
+
+
+def test_layer_toggle_sends_only_visibility(tab, studio_viser):
+    client, view = tab
+    studio, _ = studio_viser
+    _change(client, view, "det heatmap", True)  # first shown: created with its content
+    _change(client, view, "det heatmap", False)
+    predictions = studio.session.counters.predictions
+    start = len(client.messages)
+    _change(client, view, "det heatmap", True)
+    msgs = [m for m in client.messages[start:] if m.get("name", "").startswith("/")]
+    assert msgs and all(m["type"] == "SetSceneNodeVisibilityMessage" for m in msgs), [m["type"] for m in msgs]
+    assert [(m["name"], m["visible"]) for m in msgs] == [("/bev/det_heatmap", True)]
+    assert studio.session.counters.predictions == predictions
+    assert view.last_sent == []
+    _change(client, view, "det heatmap", False)
 
 
 def test_grid_slider_redecodes_only_that_task(tab, studio_viser):
@@ -119,15 +180,19 @@ def test_grid_slider_redecodes_only_that_task(tab, studio_viser):
     studio, _ = studio_viser
     runs = dict(studio.session.counters.decoder_runs)
     encoded = studio.session.counters.images_encoded
+    parts = studio.session.counters.camera_parts_built
     start = len(client.messages)
     _change(client, view, "map x range (m)", [-20.0, 20.0])
-    msg = client.wait_for(lambda m: _created(m) and m["name"] == "/bev/map_pred" and m["props"]["render_width"] == 40.0,
-                          start=start, timeout=300)
-    assert msg["props"]["render_height"] == 30.0
+    client.wait_for(lambda m: m.get("name") == "/bev/map_pred" and m.get("type") == "SceneNodeUpdateMessage"
+                    and m["updates"].get("render_width") == 40.0, start=start, timeout=300)
+    props = _props(client, "/bev/map_pred")
+    assert (props["render_width"], props["render_height"]) == (40.0, 30.0)
+    assert _content_sent(client, start) == {"/bev/map_pred"}, "only the visible map node is re-sent"
     after = studio.session.counters.decoder_runs
     assert after["map"] == runs["map"] + 1
     assert after["3dod"] == runs["3dod"] and after["motion"] == runs["motion"]
     assert studio.session.counters.images_encoded == encoded
+    assert studio.session.counters.camera_parts_built == parts
     assert view.frame.grids["map"].xbound == (-20.0, 20.0, 0.3)
 
 
@@ -151,19 +216,28 @@ def test_invalid_grid_slider_is_refused_and_reverted(tab, studio_viser):
     assert view.frame.grids["map"] == studio.session.trained_grids()["map"]
 
 
-def test_depth_probe_slider(tab):
+def test_depth_probe_slider(tab, studio_viser):
     client, view = tab
-    before = _last(client, "/probe/ray")["props"]["points"]
+    client_studio, _ = studio_viser
+    before = _props(client, "/probe/ray")["points"]
+    assert any(m.get("type") == "IcosphereMessage" and m.get("name") == "/probe/gt" for m in client.messages)
+    gt_before = [m["position"] for m in client.messages if m.get("name") == "/probe/gt"
+                 and m.get("type") == "SetPositionMessage"][-1]
+    calls = client_studio.worker.calls
     start = len(client.messages)
     _change(client, view, "probe camera", "CAM_BACK")
-    client.wait_for(lambda m: _created(m) and m["name"] == "/probe/ray", start=start, timeout=120)
+    client.wait_for(lambda m: m.get("name") == "/probe/ray" and m.get("type") == "SceneNodeUpdateMessage",
+                    start=start, timeout=120)
     assert view.probe.camera == "CAM_BACK"
     assert view.probe.ray[-1, 0] < view.probe.ray[0, 0] - 50  # the back camera's ray goes backwards
-    after = _last(client, "/probe/ray")["props"]["points"].reshape(-1, 3)
+    after = _props(client, "/probe/ray")["points"].reshape(-1, 3)
     assert after.shape == (59, 3) and after[-1, 0] < after[0, 0] - 50
     assert not np.array_equal(after, before.reshape(-1, 3))
     assert view.probe.gt_depth is not None
-    assert any(m.get("type") == "IcosphereMessage" and m.get("name") == "/probe/gt" for m in client.messages[start:])
+    assert client_studio.worker.calls == calls, "the probe reads the cached camera part: no model-worker call"
+    assert _content_sent(client, start) <= {"/probe/ray", "/probe/gt"}
+    moved = [m for m in client.messages[start:] if m.get("name") == "/probe/gt" and m.get("type") == "SetPositionMessage"]
+    assert moved and moved[-1]["position"][0] < gt_before[0] - 1, "the GT sphere moved onto the back camera's ray"
 
 
 def test_temporal_switch_reruns_the_temporal_model(tab, studio_viser):

@@ -47,7 +47,19 @@ class StudioBackend(Protocol):
         ...
 
     def trained_grids(self) -> dict[str, BEVGrid]:
-        """Grid each task was trained on (slider defaults)."""
+        """Grid each task was trained on ("reset grids")."""
+        ...
+
+    def default_grids(self) -> dict[str, BEVGrid]:
+        """The grids a new tab starts from (the studio default, ``PUT /api/grids``)."""
+        ...
+
+    def publish(self, client: str, frame: StudioFrame, score_threshold: float) -> None:
+        """Queue ``frame`` for ``client``'s own rerun recording (non-blocking; only what changed is logged)."""
+        ...
+
+    def forget(self, client: str) -> None:
+        """``client`` is gone: close its rerun recordings."""
         ...
 
     def bev_extent(self) -> BEVGrid:

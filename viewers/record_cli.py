@@ -1,7 +1,10 @@
 """``beverse record``: run the model over keyframes of a scene and write a rerun ``.rrd`` (studio blueprint).
 
 The recording has the same content and layout as the studio's live rerun stream; it is written to a temp file
-beside ``--out`` and renamed when complete.
+beside ``--out`` and renamed when complete. The keyframes go through the studio's frame pipeline
+(:class:`viewers.pipeline.FramePipeline` over :mod:`beverse.streaming`): each keyframe encodes its own 6 images and
+reuses the cached BEVs of its past frames (a 40-keyframe scene encodes 40 x 6 images, not 40 x 18). The model is
+loaded by :func:`beverse.loading.load_model` on ``--device`` in ``--precision``.
 """
 from __future__ import annotations
 
@@ -26,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--score-threshold", type=float, default=0.3, help="minimum score of logged boxes")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: up to 2)")
     parser.add_argument("--out", type=Path, required=True, help="the .rrd file to write")
+    from beverse.loading import add_runtime_arguments
+
+    add_runtime_arguments(parser, default_precision="fp32")
 
 
 def parse_range(text: str, n: int) -> range:
@@ -44,19 +50,10 @@ def parse_range(text: str, n: int) -> range:
     return out
 
 
-def _frames(model, dataset, tokens: list[str], scene_name: str, indices: range, random_weights: bool) -> Iterator:
-    """Predicted :class:`viewers.frame.StudioFrame` of each keyframe (one full forward each)."""
-    import torch
-
-    from beverse.data.dataset import collate
-    from viewers.frame_builder import SampleContext, build_frame
-
-    for token, index in zip(tokens, indices):
-        item = dataset.load_sample(token)
-        with torch.inference_mode():
-            out = model(collate([item]))
-            out.depth = out.depth[:, -1:]  # the builder takes the present frame only
-            yield build_frame(model, item, out, SampleContext(scene_name, index), random_weights=random_weights)
+def _frames(pipeline, tokens: list[str]) -> Iterator:
+    """The :class:`viewers.frame.StudioFrame` of each keyframe, in order, through the frame pipeline (streamed)."""
+    for token in tokens:
+        yield pipeline.frame(token)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -66,6 +63,8 @@ def main(args: argparse.Namespace) -> int:
     from beverse.checkpoint import CheckpointError
     from beverse.data.dataset import BEVerseDataset
     from beverse.loading import load_model
+    from viewers.dataset_view import DatasetView
+    from viewers.pipeline import FramePipeline
     from viewers.record import write_recording
 
     if args.out.suffix != ".rrd":
@@ -76,10 +75,12 @@ def main(args: argparse.Namespace) -> int:
     if checkpoint is None:
         print("WARNING: no checkpoint: recording predictions of RANDOM WEIGHTS", file=sys.stderr)
     try:
-        model = load_model(args.config, checkpoint, device="cpu", precision="fp32").model
-    except (KeyError, CheckpointError) as exc:
+        loaded = load_model(args.config, checkpoint, getattr(args, "device", "auto"),
+                            getattr(args, "precision", "fp32"))
+    except (KeyError, CheckpointError, ValueError) as exc:  # unknown preset, bad checkpoint, device / precision
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    model = loaded.model
     try:
         dataset = BEVerseDataset(args.dataroot, args.version, model.cfg, split=None, train=False)
     except Exception as exc:
@@ -102,7 +103,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     tokens = [sample_tokens[i] for i in indices]
     with tqdm(total=len(tokens), unit="sample", desc=f"record {scene_name}") as bar:
-        n = write_recording(_frames(model, dataset, tokens, scene_name, indices, checkpoint is None), args.out, args.score_threshold,
+        pipeline = FramePipeline(model, DatasetView(dataset), random_weights=loaded.random_weights,
+                                 autocast=loaded.autocast)
+        n = write_recording(_frames(pipeline, tokens), args.out, args.score_threshold,
                             on_frame=lambda _: bar.update(1))
     print(f"wrote {args.out} ({n} keyframes of {scene_name}, {args.out.stat().st_size / 2 ** 20:.1f} MiB)")
     return 0

@@ -2,9 +2,13 @@
 browsers never fight over a slider.
 
 Each client has a refresh thread. GUI callbacks only record what changed and wake it; it then coalesces bursts of
-slider events into one model call (through :class:`viewers.backend.StudioBackend`, which runs the model on the
-app's worker thread) and one redraw. Display-only changes (timestep, score threshold, layers) redraw the cached
-frame without touching the model.
+slider events into one frame request (through :class:`viewers.backend.StudioBackend`, which runs the frame pipeline
+on the app's worker thread: only the pieces the change invalidated are computed) and one update of the scene, in
+which only the nodes whose pieces changed are sent (:class:`viewers.viser_scene.SceneDrawer`). Display-only changes
+(timestep, score threshold, layers) never reach the backend's model; the depth probe is read from the frame's
+cached camera part and recomputed only when its camera, pixel or sample changes. Each tab has its own grids and
+switches, starting from the backend's default grids, and its own rerun recording (``backend.publish`` with the
+tab's client name ``viser-<id>``; the publisher logs on its own thread, never on the model worker).
 """
 from __future__ import annotations
 
@@ -22,6 +26,7 @@ from beverse.config import CAMERA_NAMES, BEVGrid
 from viewers.backend import FrameRequest, SceneSummary, StudioBackend
 from viewers.camera_panels import camera_panel
 from viewers.frame import DepthProbe, StudioFrame
+from viewers.frame_builder import part_probe
 from viewers.geometry3d import pick_camera_pixel, ray_ground_point
 from viewers.viser_export import scene_html
 from viewers.viser_scene import MapMode, Overlay, SceneDrawer, ViewState
@@ -73,6 +78,7 @@ class ClientView:
     def __init__(self, client: viser.ClientHandle, backend: StudioBackend) -> None:
         self.client = client
         self.backend = backend
+        self.name = f"viser-{client.client_id}"
         self.scenes: list[SceneSummary] = backend.scenes()
         self.view = ViewState()
         self.drawer = SceneDrawer(client.scene)
@@ -84,7 +90,7 @@ class ClientView:
         self.errors: list[str] = []
         self._trained = backend.trained_grids()
         self._extent = backend.bev_extent()
-        self._grids: dict[str, BEVGrid] = dict(self._trained)  # the last accepted grids
+        self._grids: dict[str, BEVGrid] = {**self._trained, **backend.default_grids()}  # the last accepted grids
         self._last_refused: dict[str, BEVGrid] = {}
         self._lock = threading.Lock()
         self._grid_lock = threading.RLock()
@@ -95,6 +101,12 @@ class ClientView:
         self._need_probe = True
         self._need_redraw = True
         self._quiet = 0  # > 0 while the view itself moves the grid sliders (revert / reset), under _grid_lock
+        self._probe_key: tuple | None = None
+        self._panel_keys: dict[str, tuple] = {}
+        self._stats_key: tuple | None = None
+        self._published: tuple | None = None
+        self.sent_at = 0.0  # perf_counter when the last update was flushed to the browser
+        self.last_sent: list[str] = []  # node groups whose content the last update sent
         self.c = ClientControls()
         self._image_size = (0, 0)
         self._build_gui()
@@ -116,7 +128,7 @@ class ClientView:
             c.temporal = gui.add_checkbox("temporal fusion", True)
             c.align = gui.add_checkbox("ego-motion alignment", True)
             ex = self._extent
-            for task, g in self._trained.items():
+            for task, g in self._grids.items():
                 with gui.add_folder(f"grid sampler: {task}", expand_by_default=False):
                     c.grids[task] = TaskGridControls(
                         x=gui.add_multi_slider(f"{task} x range (m)", min=ex.xbound[0], max=ex.xbound[1],
@@ -341,23 +353,36 @@ class ClientView:
 
     def _refresh(self, predict: bool, probe: bool, redraw: bool) -> None:
         token = self.current_token()
-        if predict:
+        if predict or self.frame is None or self.frame.sample_token != token:
             self.frame = self.backend.frame(token, self.current_request())
             self.frames_received += 1
             self._sync_ranges(self.frame)
-        if self.frame is None:
-            return
+        frame = self.frame
         view = self._view_state()
-        if probe or predict:
-            cam = self.c.probe_camera.value
-            self.probe = self.backend.depth_probe(token, cam, float(self.c.probe_u.value), float(self.c.probe_v.value))
+        key = (frame.part, tuple(frame.layers.values()), view.score_threshold)
+        if self._published is None or not all(a is b for a, b in zip(self._published, key[:2])) \
+                or self._published[2] != key[2]:
+            self.backend.publish(self.name, frame, view.score_threshold)  # queued: logged on the publisher's thread
+            self._published = key
+        probe_key = (frame.part, self.c.probe_camera.value, float(self.c.probe_u.value), float(self.c.probe_v.value))
+        new_probe = self._probe_key is None or probe_key[0] is not self._probe_key[0] or probe_key[1:] != \
+            self._probe_key[1:]
+        if new_probe and frame.part is not None:
+            self.probe = part_probe(frame.part, *probe_key[1:])
+            self._probe_key = probe_key
+        elif new_probe:
+            self.probe = self.backend.depth_probe(token, *probe_key[1:])
+            self._probe_key = probe_key
         with self.client.atomic():
-            if redraw or predict:
-                self.drawer.draw(self.frame, view)
-            self.drawer.draw_probe(self.probe)
-        self._update_panels(view)
-        self._update_probe_plot()
-        self._update_stats()
+            self.last_sent = self.drawer.draw(frame, view)
+            if self.drawer.draw_probe(self.probe):
+                self.last_sent.append("probe")
+            self._update_panels(view)
+            if new_probe:
+                self._update_probe_plot()
+            self._update_stats(view)
+        self.client.flush()
+        self.sent_at = time.perf_counter()
 
     def _sync_ranges(self, frame: StudioFrame) -> None:
         if int(self.c.timestep.max) != max(frame.n_future, 1):
@@ -368,12 +393,21 @@ class ClientView:
             self.c.probe_u.max, self.c.probe_v.max = w - 1, h - 1
 
     def _update_panels(self, view: ViewState) -> None:
+        """Re-render a camera's GUI panel only when its image, boxes, threshold, GT toggle or probe ring changed."""
         assert self.frame is not None
-        pred = self.frame.pred_boxes.above(view.score_threshold)
-        for cam in self.frame.cameras:
+        f = self.frame
+        pred = None
+        for cam in f.cameras:
             uv = (self.probe.u, self.probe.v) if self.probe is not None and self.probe.camera == cam.name else None
-            self.c.camera_images[cam.name].image = camera_panel(cam, pred, self.frame.gt_boxes if view.show_gt
-                                                                else None, uv)
+            key = (f.part, f.layers.get("3dod"), view.score_threshold, view.show_gt, uv)
+            old = self._panel_keys.get(cam.name)
+            if old is not None and old[0] is key[0] and old[1] is key[1] and old[2:] == key[2:]:
+                continue
+            if pred is None:
+                pred = f.pred_boxes.above(view.score_threshold)
+            self.c.camera_images[cam.name].image = camera_panel(cam, pred, f.gt_boxes if view.show_gt else None, uv)
+            self._panel_keys[cam.name] = key
+            self.last_sent.append(f"panel/{cam.name}")
 
     def _update_probe_plot(self) -> None:
         p = self.probe
@@ -387,17 +421,23 @@ class ClientView:
         self.c.probe_text.content = (f"`{p.camera}` pixel ({p.u:.0f}, {p.v:.0f}) → cell {p.cell}: expected "
                                      f"**{p.expected_depth:.2f} m**, entropy {p.entropy:.2f} nats, GT {gt_txt}")
 
-    def _update_stats(self) -> None:
+    def _update_stats(self, view: ViewState) -> None:
         f = self.frame
         assert f is not None
+        key = (f.part, tuple(f.layers.values()), view.score_threshold)
+        if self._stats_key is not None and all(a is b for a, b in zip(self._stats_key[:2], key[:2])) \
+                and self._stats_key[2] == key[2]:
+            return
+        self._stats_key = key
         work = f.counters.get("work", {}) if isinstance(f.counters, dict) else {}
         timings = " · ".join(f"{k} {v * 1000:.0f} ms" for k, v in f.timings.items())
         iou = (" · ".join(f"{k} {v:.1f}" for k, v in f.map_iou.items()) if f.map_iou else "no GT")
         warn = "**⚠ random weights: predictions are meaningless**  \n" if f.random_weights else ""
+        runs = work.get("decoder_runs", {})
         self.c.stats.content = (
-            f"{warn}**{f.scene_name}** sample {f.index_in_scene} · {len(f.pred_boxes.above(self.view_score()))} boxes"
-            f"  \nmap IoU: {iou}  \nthis update: images encoded {work.get('images_encoded', 0)}, decoder runs "
-            f"{work.get('decoder_runs', {})}  \n{timings}")
+            f"{warn}**{f.scene_name}** sample {f.index_in_scene} · {len(f.pred_boxes.above(view.score_threshold))} "
+            f"boxes  \nmap IoU: {iou}  \nthis update: images encoded {work.get('images_encoded', 0)}, decoder runs "
+            f"{', '.join(f'{t} {n}' for t, n in runs.items()) or 'none'}  \n{timings}")
 
     def view_score(self) -> float:
         return float(self.c.score.value)
@@ -405,6 +445,10 @@ class ClientView:
     def close(self) -> None:
         self._stop = True
         self._wake.set()
+        try:
+            self.backend.forget(self.name)
+        except Exception:  # the studio may already be closing
+            log.debug("forget failed", exc_info=True)
 
 
 class StudioViser:

@@ -1,5 +1,11 @@
 """Draw a :class:`viewers.frame.StudioFrame` into a viser scene (a client's ``client.scene`` or ``server.scene``).
 
+Nodes are created once and then mutated through their handles (``handle.image``, ``.points``, ``.visible``, ...,
+as viser's own examples do). Each group of nodes remembers which pieces it shows (the frame's camera part, one task
+layer, the timestep, the score threshold...) and is re-sent only when one of those changed; a group that is hidden
+is only hidden (its content is brought up to date when it is shown again). A grid change of one task therefore
+re-sends that task's nodes only; a layer toggle sends one visibility message.
+
 Scene tree (ego frame, +z up): ``/ego/car``, ``/grid``, ``/cameras/<CAM>`` (frustum + image), ``/boxes/pred``
 (wireframes, ``/boxes/pred/labels/<i>``, ``/boxes/pred_velocity``), ``/boxes/gt``, ``/lss/points``,
 ``/bev/<layer>`` (textured ground planes), ``/motion/trajectories`` and ``/motion/now``, ``/probe/ray`` and
@@ -117,14 +123,39 @@ def ray_position(probe: DepthProbe, depth: float) -> np.ndarray:
     return probe.ray[0] + (depth - b0) * (probe.ray[-1] - probe.ray[0]) / max(b1 - b0, 1e-6)
 
 
+def _same(a: Any, b: Any) -> bool:
+    """Keys equal: the same objects (identity: pieces of the cache) and equal plain values."""
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if a is b:
+        return True
+    if isinstance(a, (int, float, str, bool, type(None), enum.Enum)) and type(a) is type(b):
+        return a == b
+    return False
+
+
+_NO_SEGMENT = np.zeros((1, 2, 3), np.float32)
+
+
+def _segment_colors(cols: np.ndarray) -> np.ndarray:
+    return np.repeat(np.asarray(cols, np.uint8).reshape(-1, 3)[:, None], 2, 1)
+
+
 class SceneDrawer:
-    """Keeps the handles of one scene API and redraws a frame into it."""
+    """Keeps the handles of one scene API and brings them up to date with a frame and a view.
+
+    ``sent`` lists the node groups updated by the last :meth:`draw` (content, not just visibility); tests and the
+    benchmark read it.
+    """
 
     def __init__(self, scene: Any) -> None:
         self.scene = scene
+        self._h: dict[str, Any] = {}
+        self._shown: dict[str, Any] = {}
         self._labels: list[Any] = []
         self._static_done = False
         self.draw_count = 0
+        self.sent: list[str] = []
 
     def draw_static(self) -> None:
         """Ground grid and ego car (once)."""
@@ -136,108 +167,221 @@ class SceneDrawer:
         self.scene.add_glb("/ego/car", ego_car_glb())
         self._static_done = True
 
-    def _clear_labels(self) -> None:
-        for h in self._labels:
-            h.remove()
-        self._labels = []
+    # -- bookkeeping ------------------------------------------------------------------------------------------
+    def _stale(self, group: str, key: Any) -> bool:
+        return group not in self._shown or not _same(self._shown[group], key)
 
-    def draw(self, frame: StudioFrame, view: ViewState) -> None:
-        """Draw everything of ``frame`` that ``view`` asks for."""
+    def _done(self, group: str, key: Any) -> None:
+        self._shown[group] = key
+        self.sent.append(group)
+
+    def _visible(self, name: str, visible: bool) -> None:
+        h = self._h.get(name)
+        if h is not None:
+            h.visible = bool(visible)
+
+    def _segments(self, name: str, segs: np.ndarray, colors: Any, thickness: float, visible: bool) -> None:
+        """Line segments ``[k, 2, 3]`` (k may be 0: the node is hidden) with colours ``[k, 2, 3]`` or one RGB."""
+        has = len(segs) > 0
+        pts = np.asarray(segs, np.float32).reshape(-1, 2, 3) if has else _NO_SEGMENT
+        cols = colors if has else (0, 0, 0)
+        if isinstance(cols, tuple):
+            cols = np.tile(np.asarray(cols, np.uint8), (len(pts), 2, 1))
+        h = self._h.get(name)
+        if h is None:
+            self._h[name] = self.scene.add_line_segments(name, points=pts, colors=cols, thickness=thickness,
+                                                         thickness_units="screen", visible=visible and has)
+            return
+        h.points = pts
+        h.colors = np.asarray(cols, np.uint8)
+        h.visible = bool(visible and has)
+
+    def _cloud(self, name: str, points: np.ndarray, colors: np.ndarray, size: float, visible: bool) -> None:
+        pts = np.asarray(points, np.float32).reshape(-1, 3)
+        cols = np.asarray(colors, np.uint8).reshape(-1, 3)
+        h = self._h.get(name)
+        if h is None:
+            self._h[name] = self.scene.add_point_cloud(name, points=pts, colors=cols, point_size=size,
+                                                       point_shape="circle", precision="float32",
+                                                       visible=visible and len(pts) > 0)
+            return
+        h.points = pts
+        h.colors = cols
+        h.point_size = size
+        h.visible = bool(visible and len(pts) > 0)
+
+    # -- the frame --------------------------------------------------------------------------------------------
+    def draw(self, frame: StudioFrame, view: ViewState) -> list[str]:
+        """Bring every node up to date with ``frame`` and ``view``; returns the groups whose content was sent."""
+        self.sent = []
         self.draw_static()
-        self._draw_cameras(frame, view)
-        self._draw_boxes(frame, view)
-        pts = frame.points
-        self.scene.add_point_cloud("/lss/points", points=pts.points.astype(np.float32),
-                                   colors=colormap(pts.probability, 0.0, 1.0), point_size=view.point_size,
-                                   point_shape="circle", precision="float32", visible=view.show_points)
+        part = frame.part if frame.part is not None else frame
+        det = frame.layers.get("3dod", frame)
+        motion = frame.layers.get("motion", frame)
+        self._draw_cameras(frame, part, view)
+        self._draw_points(frame, part, view)
+        self._draw_gt(frame, part, view)
+        self._draw_pred(frame, det, view)
         self._draw_bev(frame, view)
-        self._draw_motion(frame, view)
+        self._draw_motion(frame, motion, view)
         self.draw_count += 1
+        return list(self.sent)
 
-    def _draw_cameras(self, frame: StudioFrame, view: ViewState) -> None:
+    def _draw_cameras(self, frame: StudioFrame, part: Any, view: ViewState) -> None:
+        if not view.show_cameras:
+            for cam in frame.cameras:
+                self._visible(f"/cameras/{cam.name}", False)
+            return
+        if not self._stale("cameras", part):
+            for cam in frame.cameras:
+                self._visible(f"/cameras/{cam.name}", True)
+            return
         for cam in frame.cameras:
+            name = f"/cameras/{cam.name}"
             h, w = cam.image.shape[:2]
             fov = 2.0 * float(np.arctan2(h / 2.0, cam.intrinsic[1, 1]))
-            self.scene.add_camera_frustum(f"/cameras/{cam.name}", fov=fov, aspect=w / h, scale=CAMERA_FRUSTUM_SCALE,
-                                          image=cam.image, format="jpeg", jpeg_quality=85,
-                                          wxyz=tuple(matrix_to_wxyz(cam.cam_to_ego[:3, :3])),
-                                          position=tuple(cam.cam_to_ego[:3, 3].astype(float)),
-                                          color=(40, 40, 40), visible=view.show_cameras, cast_shadow=False,
-                                          receive_shadow=False)
+            wxyz = tuple(float(x) for x in matrix_to_wxyz(cam.cam_to_ego[:3, :3]))
+            pos = tuple(float(x) for x in cam.cam_to_ego[:3, 3])
+            handle = self._h.get(name)
+            if handle is None:
+                self._h[name] = self.scene.add_camera_frustum(
+                    name, fov=fov, aspect=w / h, scale=CAMERA_FRUSTUM_SCALE, image=cam.image, format="jpeg",
+                    jpeg_quality=85, wxyz=wxyz, position=pos, color=(40, 40, 40), visible=True, cast_shadow=False,
+                    receive_shadow=False)
+                continue
+            handle.image = cam.image
+            handle.fov, handle.aspect = fov, w / h
+            handle.wxyz, handle.position = wxyz, pos
+            handle.visible = True
+        self._done("cameras", part)
 
-    def _draw_boxes(self, frame: StudioFrame, view: ViewState) -> None:
-        self._clear_labels()
-        pred = frame.pred_boxes.above(view.score_threshold)
-        segs = box_edge_segments(pred.centers, pred.sizes, pred.yaw)
-        cols = np.repeat(class_colors(pred.labels), 12, axis=0)
-        self.scene.add_line_segments("/boxes/pred", points=segs.reshape(-1, 2, 3) if len(segs) else
-                                     np.zeros((1, 2, 3), np.float32),
-                                     colors=np.repeat(cols[:, None], 2, 1) if len(segs) else (0, 0, 0),
-                                     thickness=2.5, thickness_units="screen", visible=view.show_pred and len(pred) > 0)
-        vsegs, owner = velocity_segments(pred)
-        self.scene.add_line_segments("/boxes/pred_velocity", points=vsegs if len(vsegs) else
-                                     np.zeros((1, 2, 3), np.float32),
-                                     colors=np.repeat(class_colors(pred.labels[owner])[:, None], 2, 1)
-                                     if len(vsegs) else (0, 0, 0),
-                                     thickness=2.0, thickness_units="screen", visible=view.show_pred and len(vsegs) > 0)
-        if view.show_pred:
-            for i in np.argsort(-pred.scores)[:MAX_LABELS]:
-                top = pred.centers[i] + np.array([0, 0, pred.sizes[i, 2] / 2 + 0.3], np.float32)
-                name = CLASS_NAMES[int(pred.labels[i])] if 0 <= int(pred.labels[i]) < len(CLASS_NAMES) else "?"
-                self._labels.append(self.scene.add_label(f"/boxes/pred/labels/{i}", f"{name} {pred.scores[i]:.2f}",
-                                                         position=tuple(top.astype(float))))
+    def _draw_points(self, frame: StudioFrame, part: Any, view: ViewState) -> None:
+        key = (part, view.point_size)
+        if view.show_points and self._stale("points", key):
+            pts = frame.points
+            self._cloud("/lss/points", pts.points, colormap(pts.probability, 0.0, 1.0), view.point_size, True)
+            self._done("points", key)
+        else:
+            self._visible("/lss/points", view.show_points and len(frame.points.points) > 0)
+
+    def _draw_gt(self, frame: StudioFrame, part: Any, view: ViewState) -> None:
         gt = frame.gt_boxes if frame.gt_boxes is not None else Boxes.empty()
-        gsegs = box_edge_segments(gt.centers, gt.sizes, gt.yaw)
-        self.scene.add_line_segments("/boxes/gt", points=gsegs if len(gsegs) else np.zeros((1, 2, 3), np.float32),
-                                     colors=GT_BOX_COLOR, thickness=1.5, thickness_units="screen", visible=view.show_gt and len(gt) > 0)
+        if view.show_gt and self._stale("gt", part):
+            segs = box_edge_segments(gt.centers, gt.sizes, gt.yaw)
+            self._segments("/boxes/gt", segs.reshape(-1, 2, 3), GT_BOX_COLOR, 1.5, True)
+            self._done("gt", part)
+        else:
+            self._visible("/boxes/gt", view.show_gt and len(gt) > 0)
+
+    def _draw_pred(self, frame: StudioFrame, det: Any, view: ViewState) -> None:
+        key = (det, float(view.score_threshold))
+        if not view.show_pred:
+            for name in ("/boxes/pred", "/boxes/pred_velocity"):
+                self._visible(name, False)
+            for h in self._labels:
+                h.visible = False
+            return
+        if not self._stale("pred", key):
+            return
+        pred = frame.pred_boxes.above(view.score_threshold)
+        segs = box_edge_segments(pred.centers, pred.sizes, pred.yaw).reshape(-1, 2, 3)
+        cols = np.repeat(class_colors(pred.labels), 12, axis=0)
+        self._segments("/boxes/pred", segs, _segment_colors(cols), 2.5, True)
+        vsegs, owner = velocity_segments(pred)
+        self._segments("/boxes/pred_velocity", vsegs, _segment_colors(class_colors(pred.labels[owner])), 2.0, True)
+        order = np.argsort(-pred.scores)[:MAX_LABELS]
+        for k, i in enumerate(order):
+            top = pred.centers[i] + np.array([0, 0, pred.sizes[i, 2] / 2 + 0.3], np.float32)
+            name = CLASS_NAMES[int(pred.labels[i])] if 0 <= int(pred.labels[i]) < len(CLASS_NAMES) else "?"
+            text, pos = f"{name} {pred.scores[i]:.2f}", tuple(float(x) for x in top)
+            if k < len(self._labels):
+                h = self._labels[k]
+                h.text, h.position, h.visible = text, pos, True
+            else:
+                self._labels.append(self.scene.add_label(f"/boxes/pred/labels/{k}", text, position=pos))
+        for h in self._labels[len(order):]:
+            h.visible = False
+        self._done("pred", key)
 
     def _draw_bev(self, frame: StudioFrame, view: ViewState) -> None:
         visible = view.visible_layers()
         for layer in BevLayer:
             img = frame.bev.get(layer)
-            if img is None:
+            name = f"/bev/{layer.value}"
+            if img is None or layer not in visible:
+                self._visible(name, False)
                 continue
             if layer in TIME_LAYERS:
-                rgb = img.at(view.timestep)
+                t = int(np.clip(view.timestep, 0, len(img.images) - 1))
             elif layer in FRAME_LAYERS:
-                rgb = img.at(len(img.images) - 1)
+                t = len(img.images) - 1
             else:
-                rgb = img.at(0)
+                t = 0
+            key = (img, t)
+            h = self._h.get(name)
+            if h is not None and not self._stale(name, key):
+                h.visible = True
+                continue
             x0, x1, y0, y1 = img.extent
-            self.scene.add_image(f"/bev/{layer.value}", rgba_layer(layer, rgb), render_width=x1 - x0,
-                                 render_height=y1 - y0, format="png", cast_shadow=False, receive_shadow=False,
-                                 position=((x0 + x1) / 2, (y0 + y1) / 2, LAYER_HEIGHT[layer]),
-                                 visible=layer in visible)
+            rgba = rgba_layer(layer, img.at(t))
+            pos = ((x0 + x1) / 2, (y0 + y1) / 2, LAYER_HEIGHT[layer])
+            if h is None:
+                self._h[name] = self.scene.add_image(name, rgba, render_width=x1 - x0, render_height=y1 - y0,
+                                                     format="png", cast_shadow=False, receive_shadow=False,
+                                                     position=pos, visible=True)
+            else:
+                h.image = rgba
+                h.render_width, h.render_height = float(x1 - x0), float(y1 - y0)
+                h.position = pos
+                h.visible = True
+            self._done(name, key)
 
-    def _draw_motion(self, frame: StudioFrame, view: ViewState) -> None:
-        segs, cols, now, now_cols = [], [], [], []
-        for tr in frame.trajectories:
-            colour = instance_colors(np.array([tr.instance_id]))[0]
-            for a, b in zip(tr.points[:-1], tr.points[1:]):
-                segs.append([a, b])
-                cols.append(colour)
-            if view.timestep in tr.steps:
-                now.append(tr.points[list(tr.steps).index(view.timestep)])
-                now_cols.append(colour)
-        has = bool(segs)
-        self.scene.add_line_segments("/motion/trajectories",
-                                     points=np.asarray(segs, np.float32) if has else np.zeros((1, 2, 3), np.float32),
-                                     colors=np.repeat(np.asarray(cols, np.uint8)[:, None], 2, 1) if has else (0, 0, 0),
-                                     thickness=4.0, thickness_units="screen", visible=view.show_trajectories and has)
-        self.scene.add_point_cloud("/motion/now", points=np.asarray(now, np.float32).reshape(-1, 3),
-                                   colors=np.asarray(now_cols, np.uint8).reshape(-1, 3), point_size=0.8,
-                                   point_shape="circle", precision="float32",
-                                   visible=view.show_trajectories and bool(now))
-
-    def draw_probe(self, probe: DepthProbe | None) -> None:
-        """The probed ray coloured (and sized) by probability, the GT depth as a red sphere."""
-        if probe is None:
+    def _draw_motion(self, frame: StudioFrame, motion: Any, view: ViewState) -> None:
+        if not view.show_trajectories:
+            self._visible("/motion/trajectories", False)
+            self._visible("/motion/now", False)
             return
-        self.scene.add_point_cloud("/probe/ray", points=probe.ray.astype(np.float32),
-                                   colors=colormap(probe.probabilities / max(float(probe.probabilities.max()), 1e-6)),
-                                   point_size=0.35, point_shape="circle", precision="float32")
-        if probe.gt_depth is not None:
-            self.scene.add_icosphere("/probe/gt", radius=0.35, color=(255, 0, 0),
-                                     position=tuple(ray_position(probe, probe.gt_depth).astype(float)))
+        if self._stale("trajectories", motion):
+            segs, cols = [], []
+            for tr in frame.trajectories:
+                colour = instance_colors(np.array([tr.instance_id]))[0]
+                for a, b in zip(tr.points[:-1], tr.points[1:]):
+                    segs.append([a, b])
+                    cols.append(colour)
+            self._segments("/motion/trajectories", np.asarray(segs, np.float32).reshape(-1, 2, 3),
+                           _segment_colors(np.asarray(cols, np.uint8)), 4.0, True)
+            self._done("trajectories", motion)
         else:
-            self.scene.remove_by_name("/probe/gt")
+            self._visible("/motion/trajectories", any(len(t.points) > 1 for t in frame.trajectories))
+        key = (motion, int(view.timestep))
+        if self._stale("now", key):
+            now, now_cols = [], []
+            for tr in frame.trajectories:
+                if view.timestep in tr.steps:
+                    now.append(tr.points[list(tr.steps).index(view.timestep)])
+                    now_cols.append(instance_colors(np.array([tr.instance_id]))[0])
+            self._cloud("/motion/now", np.asarray(now, np.float32), np.asarray(now_cols, np.uint8), 0.8, True)
+            self._done("now", key)
+        else:
+            h = self._h.get("/motion/now")
+            if h is not None:
+                h.visible = len(h.points) > 0
+
+    def draw_probe(self, probe: DepthProbe | None) -> bool:
+        """The probed ray coloured by probability, the GT depth as a red sphere; True when something was sent."""
+        if probe is None or not self._stale("probe", probe):
+            return False
+        cols = colormap(probe.probabilities / max(float(probe.probabilities.max()), 1e-6))
+        self._cloud("/probe/ray", probe.ray, cols, 0.35, True)
+        gt = self._h.get("/probe/gt")
+        if probe.gt_depth is not None:
+            pos = tuple(float(x) for x in ray_position(probe, probe.gt_depth))
+            if gt is None:
+                self._h["/probe/gt"] = self.scene.add_icosphere("/probe/gt", radius=0.35, color=(255, 0, 0),
+                                                                position=pos)
+            else:
+                gt.position, gt.visible = pos, True
+        elif gt is not None:
+            gt.visible = False
+        self._shown["probe"] = probe
+        return True

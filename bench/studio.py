@@ -1,0 +1,255 @@
+"""``beverse bench studio``: what a studio user waits for, through the real pipeline, on sample_data.
+
+The studio is assembled as ``beverse serve`` assembles it (model via :func:`beverse.loading.load_model`, session with
+the frame pipeline, :class:`app.studio.Studio`, a :class:`viewers.viser_app.StudioViser` on a loopback port) and one
+browser tab is stood in for by a websocket client that receives every message. Each viser tab's rerun recording is
+logged by the studio's publisher thread into an in-memory sink (the same logging and encoding as the live stream;
+``--live`` streams to a real ``rerun --serve-web`` child instead).
+
+A fixed sequence of user actions is played by assigning the tab's GUI handles (their callbacks run as for a browser
+update): sample steps (next keyframe), grid-slider moves (map x range, detection y range, motion cell size), display
+toggles (a BEV layer, the map mode, GT boxes, the future timestep) and depth-probe moves. Each action is timed from
+the value going in to the last viser message for it flushed and the tab's rerun recording logged and flushed.
+
+Reported (median ms over the sequence): ``grid_change_ms``, ``sample_step_ms``, ``display_toggle_ms``,
+``probe_ms`` and ``grid_change_vs_sample_step`` (ratio of the two medians of this run). Targets (2 idle CPU cores,
+CLI defaults): grid change <= 150 ms, display toggle <= 50 ms, sample step <= 400 ms, ratio <= 0.35.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from bench.common import emit, machine, peak_rss_mib, table
+
+TARGETS = {"grid_change_ms": 150.0, "display_toggle_ms": 50.0, "sample_step_ms": 400.0,
+           "grid_change_vs_sample_step": 0.35}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from beverse.loading import add_runtime_arguments
+
+    p.add_argument("--config", default="nano", help="model preset (default nano)")
+    p.add_argument("--dataroot", type=Path, default=Path("sample_data"))
+    p.add_argument("--version", default="v1.0-mini")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="weights (default: sample_data/checkpoints/<config>.pth if it exists, else random)")
+    p.add_argument("--live", action="store_true", help="stream to a real rerun web viewer child process")
+    add_runtime_arguments(p, default_precision="fp32")
+
+
+class _Tab:
+    """A browser tab stand-in: a websocket client of the viser server that reads (and counts) every message."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.bytes = 0
+        self.frames = 0
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, daemon=True, name="bench-tab")
+        self._thread.start()
+        asyncio.run_coroutine_threadsafe(self._connect(), self._loop).result(60)
+
+    async def _connect(self) -> None:
+        import msgspec
+        import viser
+        import websockets
+
+        self._ws = await websockets.connect(f"ws://127.0.0.1:{self.port}", max_size=None,
+                                            subprotocols=[f"viser-v{viser.__version__}"])
+        await self._ws.send(msgspec.msgpack.encode({
+            "type": "ViewerCameraMessage", "wxyz": [1, 0, 0, 0], "position": [-20, -20, 30], "fov": 1.0,
+            "near": 0.01, "far": 1000.0, "image_height": 720, "image_width": 1280, "look_at": [0, 0, 0],
+            "up_direction": [0, 0, 1]}))
+        self._reader = asyncio.ensure_future(self._read())
+
+    async def _read(self) -> None:
+        try:
+            async for raw in self._ws:
+                self.bytes += len(raw)
+                self.frames += 1
+        except Exception:
+            pass
+
+    def close(self) -> None:
+        async def _close() -> None:
+            await self._ws.close()
+        try:
+            asyncio.run_coroutine_threadsafe(_close(), self._loop).result(10)
+        finally:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(timeout=10)
+
+
+def _wait_view(vis: Any, timeout: float = 120.0) -> Any:
+    t0 = time.monotonic()
+    while not vis.clients:
+        if time.monotonic() - t0 > timeout:
+            raise TimeoutError("the viser tab did not connect")
+        time.sleep(0.02)
+    return next(iter(vis.clients.values()))
+
+
+def _act(view: Any, publisher: Any, apply: Callable[[], None], timeout: float = 300.0) -> float:
+    """Seconds from ``apply()`` (a GUI value going in) to the last viser message flushed and the tab's rerun
+    recording logged and flushed."""
+    n = view.refreshes
+    done_before = publisher.done_at if publisher is not None else 0.0
+    t0 = time.perf_counter()
+    apply()
+    if not view.wait_refresh(n, timeout):
+        raise TimeoutError("the tab did not refresh")
+    end = view.sent_at
+    if publisher is not None:
+        if not publisher.wait_idle(timeout):
+            raise TimeoutError("the rerun publisher did not finish")
+        if publisher.done_at > done_before:
+            end = max(end, publisher.done_at)
+    return end - t0
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    import torch
+
+    from app.recordings import RecordingStore
+    from app.session import ModelSession
+    from app.studio import Studio
+    from beverse.config import BEVGrid
+    from beverse.data.dataset import BEVerseDataset
+    from beverse.loading import load_model
+    from viewers.dataset_view import DatasetView
+    from viewers.rerun_stream import RerunPublisher, grpc_recordings, memory_recordings
+    from viewers.viser_app import StudioViser
+
+    checkpoint = args.checkpoint
+    default_ckpt = args.dataroot / "checkpoints" / f"{args.config}.pth"
+    if checkpoint is None and default_ckpt.is_file():
+        checkpoint = default_ckpt
+    t_load = time.perf_counter()
+    loaded = load_model(args.config, checkpoint, args.device, args.precision)
+    dataset = BEVerseDataset(args.dataroot, args.version, loaded.model.cfg, split=None, train=False)
+    load_s = time.perf_counter() - t_load
+    session = ModelSession(loaded.model, DatasetView(dataset), random_weights=loaded.random_weights,
+                           checkpoint=None if checkpoint is None else str(checkpoint), autocast=loaded.autocast)
+    live = None
+    tmp = tempfile.TemporaryDirectory(prefix="bench_studio_")
+    studio = Studio(session, RecordingStore(Path(tmp.name) / "recordings"), None, dataset_label=str(args.dataroot))
+    if args.live:
+        from bench.viewer import _free_port
+        from viewers.rerun_live import RerunLive
+
+        live = RerunLive("127.0.0.1", _free_port(), _free_port()).start()
+        studio.publisher = RerunPublisher(grpc_recordings(live.grpc_url))
+    else:
+        studio.publisher = RerunPublisher(memory_recordings())
+    publisher = studio.publisher
+    vis = StudioViser(studio, "127.0.0.1", 0)
+    tab = None
+    try:
+        tab = _Tab(vis.port)
+        view = _wait_view(vis)
+        t0 = time.perf_counter()
+        if not view.wait_idle(600):
+            raise TimeoutError("first frame")
+        publisher.wait_idle(600)
+        first_frame_s = time.perf_counter() - t0
+        c = view.c
+        scene = view._scene()
+        n_samples = len(scene.sample_tokens)
+        quick = bool(args.quick)
+        steps = 2 if quick else min(8, n_samples - 3)
+        times: dict[str, list[float]] = {"sample_step": [], "grid_change": [], "display_toggle": [], "probe": []}
+        actions: list[dict[str, Any]] = []
+
+        def record(kind: str, label: str, apply: Callable[[], None]) -> None:
+            dt = _act(view, publisher, apply)
+            times[kind].append(dt)
+            actions.append({"kind": kind, "action": label, "ms": dt * 1e3, "sent": list(view.last_sent)})
+
+        trained = view._trained
+        map_x, det_y = trained["map"].xbound, trained["3dod"].ybound
+        grid_moves = [
+            ("map x range", lambda: setattr(c.grids["map"].x, "value", (map_x[0] + 4.0, map_x[1] - 4.0))),
+            ("3dod y range", lambda: setattr(c.grids["3dod"].y, "value", (det_y[0] + 3.2, det_y[1] - 3.2))),
+            ("map x range", lambda: setattr(c.grids["map"].x, "value", (map_x[0] + 8.0, map_x[1] - 8.0))),
+            ("motion cell size", lambda: setattr(c.grids["motion"].step, "value",
+                                                 round(trained["motion"].xbound[2] + 0.5, 2))),
+            ("map x range", lambda: setattr(c.grids["map"].x, "value", (map_x[0], map_x[1]))),
+            ("3dod y range", lambda: setattr(c.grids["3dod"].y, "value", (det_y[0], det_y[1]))),
+        ]
+        toggles = [
+            ("det heatmap on", lambda: setattr(c.overlays[_overlay("DET_HEATMAP")], "value", True)),
+            ("map shows gt", lambda: setattr(c.map_mode, "value", "gt")),
+            ("GT boxes off", lambda: setattr(c.toggles["gt"], "value", False)),
+            ("future timestep 2", lambda: setattr(c.timestep, "value", 2)),
+            ("det heatmap off", lambda: setattr(c.overlays[_overlay("DET_HEATMAP")], "value", False)),
+            ("map shows pred", lambda: setattr(c.map_mode, "value", "pred")),
+            ("GT boxes on", lambda: setattr(c.toggles["gt"], "value", True)),
+            ("future timestep 0", lambda: setattr(c.timestep, "value", 0)),
+        ]
+        probes = [("probe u", lambda u=u: setattr(c.probe_u, "value", u)) for u in (60, 120, 240, 300)]
+        probes.append(("probe camera", lambda: setattr(c.probe_camera, "value", "CAM_BACK")))
+        probes.append(("probe camera", lambda: setattr(c.probe_camera, "value", "CAM_FRONT")))
+        for i in range(steps):
+            record("sample_step", f"sample {i + 1}", lambda i=i: setattr(c.sample, "value", i + 1))
+            for label, fn in (grid_moves[:2] if quick else grid_moves):
+                record("grid_change", label, fn)
+            for label, fn in (toggles[:2] if quick else toggles):
+                record("display_toggle", label, fn)
+            for label, fn in (probes[:2] if quick else probes):
+                record("probe", label, fn)
+            if quick:
+                break
+        med = {k: statistics.median(v) * 1e3 for k, v in times.items() if v}
+        res: dict[str, Any] = {
+            "bench": "studio", "config": args.config, "checkpoint": None if checkpoint is None else str(checkpoint),
+            "device": str(loaded.device), "precision": loaded.precision.value if hasattr(loaded.precision, "value")
+            else str(loaded.precision), "threads": torch.get_num_threads(),
+            "grid_change_ms": med.get("grid_change"), "sample_step_ms": med.get("sample_step"),
+            "display_toggle_ms": med.get("display_toggle"), "probe_ms": med.get("probe"),
+            "grid_change_vs_sample_step": (med["grid_change"] / med["sample_step"]
+                                           if med.get("grid_change") and med.get("sample_step") else None),
+            "targets": TARGETS, "first_frame_s": first_frame_s, "load_s": load_s,
+            "actions": actions, "viser_bytes": tab.bytes, "viser_ws_frames": tab.frames,
+            "rerun": {"mode": "live" if live else "memory", **vars(publisher.stats), "errors": publisher.errors},
+            "work": session.counters.snapshot(), "peak_rss_mib": peak_rss_mib(), "machine": machine(),
+        }
+        return res
+    finally:
+        if tab is not None:
+            tab.close()
+        vis.stop()
+        studio.close()
+        if live is not None:
+            live.stop()
+        tmp.cleanup()
+
+
+def _overlay(name: str) -> Any:
+    from viewers.viser_scene import Overlay
+
+    return Overlay[name]
+
+
+def render(r: dict[str, Any]) -> str:
+    rows = []
+    for key, target in TARGETS.items():
+        v = r.get(key)
+        rows.append([key, "-" if v is None else f"{v:.3f}" if key.endswith("step") else f"{v:.1f}",
+                     f"<= {target}", "-" if v is None else ("ok" if v <= target else "MISSED")])
+    rows.append(["probe_ms", f"{r['probe_ms']:.1f}" if r.get("probe_ms") is not None else "-", "", ""])
+    head = (f"bench studio: {r['config']} on {r['device']} ({r['precision']}), {r['threads']} threads, rerun "
+            f"{r['rerun']['mode']}; first frame {r['first_frame_s']:.2f} s")
+    return head + "\n" + table(["measure", "value", "target", ""], rows)
+
+
+def main(args: argparse.Namespace) -> int:
+    res = run(args)
+    emit(res, args, render)
+    return 0
