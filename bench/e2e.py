@@ -8,10 +8,10 @@
 * **re-decode**: after a grid change of one task (its x range shifted by 5 cells: same cell count as the trained
   grid), only that task runs again from the cached present BEV (and cached shared feature):
   ``model.decode(out, grids, tasks=(task,))``. Checked: re-decoding on the unchanged grid reproduces the outputs.
-* **fused vs reference**: the default forward runs the BEV-side modules through :mod:`beverse.model.fused` (BN
-  folded, sibling convolutions merged, present-frame-only temporal model; same function). The streaming frame and
-  the re-decodes are timed again with :func:`beverse.model.fused.reference_execution` (the modules' plain
-  forwards) in the same process, on the same inputs, and the outputs of the two are compared.
+* **fused vs reference**: the timed model is ``beverse.inference.fuse.fuse(model)`` (BN folded, sibling
+  convolutions merged, present-frame-only temporal model; same function). The streaming frame and the re-decodes
+  are timed again with the reference model (the modules' plain forwards) in the same process, on the same inputs,
+  and the outputs of the two are compared.
 * **post-processing** (``beverse.postprocess``): CenterPoint decode + NMS, map argmax, motion instances, timed
   separately; ``frame_s`` is the network only (image encoder .. decoders).
 
@@ -32,7 +32,7 @@ import torch
 from bench.common import emit, machine, peak_rss_mib, table
 from beverse.config import PRESETS, BEVGrid, get_config
 from beverse.info import count_flops
-from beverse.model import fused
+from beverse.inference.fuse import fuse
 from beverse.model.beverse import BEVerse, StageOutputs, camera_geometry
 from beverse.testing import random_batch
 
@@ -165,15 +165,14 @@ def reference_run(model: BEVerse, batch: dict[str, Any], fused_stream: StageOutp
     times: list[float] = []
     stages: list[dict[str, float]] = []
     past = fused_stream.bev_frames[:, :-1]
-    with fused.reference_execution():
-        for i in range(warmup + reps):
-            t0 = time.perf_counter()
-            out = streaming_forward(model, batch, past)
-            if i >= warmup:
-                times.append(time.perf_counter() - t0)
-                stages.append(dict(out.timings))
-        redec = {task: _stats(redecode_times(model, out, task, shifted_grid(grids[task]), reps, warmup))
-                 for task in model.cfg.head.tasks}
+    for i in range(warmup + reps):
+        t0 = time.perf_counter()
+        out = streaming_forward(model, batch, past)
+        if i >= warmup:
+            times.append(time.perf_counter() - t0)
+            stages.append(dict(out.timings))
+    redec = {task: _stats(redecode_times(model, out, task, shifted_grid(grids[task]), reps, warmup))
+             for task in model.cfg.head.tasks}
     keys = list(dict.fromkeys(k for d in stages for k in d))
     return {"streaming_s": _stats(times), "stages": {k: _stats([d.get(k, 0.0) for d in stages]) for k in keys},
             "redecode_s": redec,
@@ -210,18 +209,6 @@ def apply_overrides(cfg: Any, overrides: list[str]) -> Any:
     return cfg
 
 
-def keep_pooling_fp32(model: BEVerse) -> None:
-    """Under autocast the context arrives in bf16 while the depth stays fp32 (softmax), and the sparse-CSR matmul has
-    no bf16 kernel: run the pooling in fp32 (bench-local wrapper; the model code is unchanged)."""
-    splat = model.transformer.splat
-
-    def splat_fp32(depth: torch.Tensor, context: torch.Tensor, cams: Any) -> torch.Tensor:
-        with torch.autocast("cpu", enabled=False):
-            return splat(depth.float(), context.float(), cams)
-
-    model.transformer.splat = splat_fp32  # type: ignore[method-assign]
-
-
 def quick_config(name: str):
     """The preset with about 4x fewer image pixels (smoke tests only; every stage still runs)."""
     cfg = get_config(name)
@@ -234,10 +221,9 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast:
                overrides: list[str] | None = None) -> dict[str, Any]:
     cfg = apply_overrides(quick_config(name) if quick else get_config(name), overrides or [])
     torch.manual_seed(0)
-    model = BEVerse(cfg).eval()
+    reference_model = BEVerse(cfg).eval()
+    model = fuse(reference_model)  # the pooling runs in fp32 under autocast (beverse.model.view_transformer)
     batch = random_batch(cfg)
-    if autocast:
-        keep_pooling_fp32(model)
     if quick:  # smoke test: one rep of a randomly initialised preset, no warm-up
         warmup = 0
     full_t: list[dict[str, float]] = []
@@ -272,7 +258,7 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast:
             _, same = redecode(model, stream, task, grids[task])
             redec_check[task] = max_diff(same.outputs[task], stream.outputs[task])
 
-        reference = None if autocast else reference_run(model, batch, stream, reps, warmup, grids)
+        reference = None if autocast else reference_run(reference_model, batch, stream, reps, warmup, grids)
 
     autocast_check = None
     if autocast:  # accuracy of the reduced-precision run against fp32, relative to each output's magnitude
@@ -312,7 +298,7 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast:
                    "redecode_same_grid": redec_check,
                    "redecode_max_abs_diff": max(redec_check.values(), default=0.0)},
         "peak_rss_mib": peak_rss_mib(), "autocast": autocast, "autocast_vs_fp32": autocast_check,
-        "params": model.trainable_parameters(),
+        "params": reference_model.trainable_parameters(),
         "reference": reference,
     }
     # the goals are set for the nano preset on 2 cores; other presets report the same numbers without a verdict

@@ -1,4 +1,5 @@
-"""Fused inference (beverse.model.fused) computes the reference modules' function from the same parameters."""
+"""The fused inference model (``beverse.inference.fuse``) computes the reference modules' function from the same
+parameters: ``model(b)`` against ``fuse(model)(b)``."""
 from dataclasses import replace
 
 import pytest
@@ -6,7 +7,7 @@ import torch
 from torch import nn
 
 from beverse.config import DET_GRID, TemporalConfig, get_config
-from beverse.model import fused
+from beverse.inference.fuse import FusedBEVerse, FusedCenterHead, fold_bn, fuse
 from beverse.model.beverse import BEVerse
 from beverse.model.heads.motion import MotionHead
 from beverse.model.layers import BasicBlock, ConvModule
@@ -44,11 +45,11 @@ def assert_same(a, b, rtol: float = 1e-4) -> None:
         assert float((x - y).abs().max()) <= rtol * scale, float((x - y).abs().max())
 
 
-def both(fn):
+def both(model: nn.Module, fn):
+    """``fn(model)`` and ``fn(fuse(model))`` without autograd."""
+    fused = fuse(model)
     with torch.no_grad():
-        with fused.reference_execution():
-            ref = fn()
-        return ref, fn()
+        return fn(model), fn(fused)
 
 
 def test_fold_bn_hand_computed():
@@ -61,7 +62,7 @@ def test_fold_bn_hand_computed():
         bn.running_var.fill_(4.0)
         bn.weight.fill_(5.0)
         bn.bias.fill_(6.0)
-    w, b = fused.fold_bn(conv.weight, bn, conv.bias)
+    w, b = fold_bn(conv.weight, bn, conv.bias)
     # y = 5 * (2x + 1 - 3) / 2 + 6 = 5x + 1
     assert float(w.flatten()[0]) == pytest.approx(5.0) and float(b[0]) == pytest.approx(1.0)
 
@@ -71,7 +72,7 @@ def test_nano_whole_forward_matches_reference():
     torch.manual_seed(0)
     model = randomise(BEVerse(cfg))
     batch = random_batch(cfg, batch_size=2, seed=3)
-    ref, out = both(lambda: model(batch))
+    ref, out = both(model, lambda m: m(batch))
     assert_same(out.present_bev, ref.present_bev)
     assert_same(out.shared_feature, ref.shared_feature)
     assert_same(out.outputs, ref.outputs)
@@ -79,19 +80,40 @@ def test_nano_whole_forward_matches_reference():
     assert all(t.is_contiguous() for t in flat(out.outputs) + [out.present_bev, out.shared_feature])
 
 
-def test_fused_path_really_runs_and_is_cached():
+def test_fuse_builds_fused_modules_once_and_leaves_the_model_alone():
     cfg = get_config("nano")
     model = randomise(BEVerse(cfg))
-    head = model.pts_bbox_head.task_decoders["3dod"]
-    x = torch.randn(1, cfg.head.task_encoder.out_channels, 16, 16)
-    with torch.no_grad():
-        head(x)
-    cache = head.__dict__[fused._CACHE_ATTR][1]
-    n_sub = len(head.task_heads) * len(head.task_heads[0].head_names)
-    assert cache["first"][0].shape[0] == n_sub * cfg.head.det.head_conv  # all sub-heads in one conv
-    with torch.no_grad():
-        head(x)
-    assert head.__dict__[fused._CACHE_ATTR][1] is cache  # unchanged parameters: not rebuilt
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    fused = fuse(model)
+    assert isinstance(fused, FusedBEVerse) and type(model) is BEVerse
+    head = fused.pts_bbox_head.task_decoders["3dod"]
+    assert isinstance(head, FusedCenterHead)
+    n_sub = len(head.names)
+    assert n_sub == len(cfg.head.det.tasks) * 6 and head.w1.shape[0] == n_sub * cfg.head.det.head_conv  # one conv
+    # no BatchNorm is left in the fused copy; the reference model still has all of them, unchanged
+    assert not any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in fused.modules())
+    assert any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in model.modules())
+    after = model.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    with pytest.raises(ValueError, match="eval mode"):
+        fuse(model.train())
+
+
+def test_reference_modules_do_not_import_the_inference_package():
+    """Imports go one way: beverse.inference imports beverse.model, never the reverse (no hooks in the reference)."""
+    import ast
+    import pathlib
+    import beverse.model
+    root = pathlib.Path(beverse.model.__file__).parent
+    imported = set()
+    for path in root.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                imported.add(node.module or "")
+            elif isinstance(node, ast.Import):
+                imported.update(a.name for a in node.names)
+    assert "beverse.model.multitask_head" in imported  # the walk sees the package's imports
+    assert not [m for m in imported if m.startswith("beverse.inference") or "fused" in m]
 
 
 def test_per_task_encoders_fiery_and_single_frame_motion():
@@ -103,11 +125,11 @@ def test_per_task_encoders_fiery_and_single_frame_motion():
     cfg = replace(base, head=head)
     model = randomise(BEVerse(cfg), seed=1)
     present = torch.randn(2, 32, 64, 64)
-    ref, out = both(lambda: model.pts_bbox_head(present))
+    ref, out = both(model.pts_bbox_head, lambda m: m(present))
     assert_same(out, ref)
     single = randomise(MotionHead(32, replace(base.head.motion, n_future=0)), seed=2)
     x = torch.randn(1, 32, 20, 24)
-    ref, out = both(lambda: single(x))
+    ref, out = both(single, lambda m: m(x))
     assert_same(out, ref)
 
 
@@ -120,7 +142,7 @@ def test_temporal_model_any_length_invalid_frames_and_egopose(frames):
     ego = torch.randn(2, frames, 6) * 0.2
     valid = torch.ones(2, frames, dtype=torch.bool)
     valid[1, 0] = False  # docs/QUIRKS.md #4 fill on the second sample
-    ref, out = both(lambda: model(x, ego, valid))
+    ref, out = both(model, lambda m: m(x, ego, valid))
     assert_same(out, ref)
     assert out.shape == (2, 16, *grid.shape)
 
@@ -128,16 +150,16 @@ def test_temporal_model_any_length_invalid_frames_and_egopose(frames):
 def test_basic_block_layouts():
     block = randomise(BasicBlock(8, 16, stride=2))  # task-encoder layout: 3x3 biased strided shortcut
     x = torch.randn(1, 8, 13, 11)  # odd sizes
-    ref, out = both(lambda: block(x))
+    ref, out = both(block, lambda m: m(x))
     assert_same(out, ref)
     assert out.shape == (1, 16, 7, 6)
     cm = randomise(ConvModule(8, 4, 3, stride=2))
-    ref, out = both(lambda: cm(x))
+    ref, out = both(cm, lambda m: m(x))
     assert_same(out, ref)
 
 
-def test_cache_follows_the_parameters():
-    """A checkpoint load, an optimiser step or a BN statistics update rebuilds the folded weights."""
+def test_fuse_after_a_checkpoint_load_uses_the_new_weights():
+    """Fusing is a compile step: fuse after loading (the fused copy does not follow later changes of the source)."""
     cfg = get_config("nano")
     a = randomise(BEVerse(cfg), seed=0)
     b = randomise(BEVerse(cfg), seed=5)
@@ -145,33 +167,12 @@ def test_cache_follows_the_parameters():
         for p in b.pts_bbox_head.parameters():
             p.mul_(1.1)
     x = torch.randn(1, 32, 64, 64)
+    stale = fuse(a)
+    a.load_state_dict(b.state_dict())
     with torch.no_grad():
-        before = a.pts_bbox_head(x)
-        a.load_state_dict(b.state_dict())
-        after = a.pts_bbox_head(x)
-        with fused.reference_execution():
-            expected = b.pts_bbox_head(x)
-    assert_same(after, expected)
-    assert float((flat(before)[0] - flat(after)[0]).abs().max()) > 1e-3
-    # a training-mode forward updates the BN running statistics: the next eval forward must use the new ones
-    a.train()
-    a.pts_bbox_head(x)
-    a.eval()
-    ref, out = both(lambda: a.pts_bbox_head(x))
-    assert_same(out, ref)
-
-
-def test_training_and_autograd_use_the_reference_path():
-    cfg = get_config("nano")
-    model = randomise(BEVerse(cfg))
-    det = model.pts_bbox_head.task_decoders["3dod"]
-    x = torch.randn(1, 32, 16, 16, requires_grad=True)
-    out = det(x)  # eval mode but autograd on: the folded (detached) weights must not be used
-    sum(t.sum() for t in flat(out)).backward()
-    assert x.grad is not None and det.shared_conv.conv.weight.grad is not None
-    assert fused._CACHE_ATTR not in det.__dict__
-    with fused.reference_execution():
-        assert not fused.active(det)
+        expected = b.pts_bbox_head(x)
+        assert_same(fuse(a).pts_bbox_head(x), expected)
+        assert float((flat(stale.pts_bbox_head(x))[0] - flat(expected)[0]).abs().max()) > 1e-3
 
 
 def test_model_built_inside_inference_mode():
@@ -180,7 +181,6 @@ def test_model_built_inside_inference_mode():
     with torch.inference_mode():
         model = BEVerse(cfg).eval()
         x = torch.randn(1, 32, 64, 64)
-        out = model.pts_bbox_head(x)
-        with fused.reference_execution():
-            ref = model.pts_bbox_head(x)
+        ref = model.pts_bbox_head(x)
+        out = fuse(model).pts_bbox_head(x)
     assert_same(out, ref)

@@ -8,7 +8,6 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from beverse.config import ResNetConfig, SwinConfig
-from beverse.model import fused
 from beverse.model.resnet import ResNet
 from beverse.model.swin import SwinTransformer
 from beverse.model.task_encoder import Up
@@ -42,5 +41,4 @@ class FPN_LSS(nn.Module):  # noqa: N801 (paper / checkpoint name)
         high_res, low_res = feats
         if high_res.shape[1] + low_res.shape[1] != self.in_channels:
             raise ValueError(f"channels {high_res.shape[1]} + {low_res.shape[1]} != in_channels {self.in_channels}")
-        out = self.up(low_res, high_res)
-        return fused.to_std(out) if fused.active(self) else out
+        return self.up(low_res, high_res)

@@ -19,8 +19,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from beverse.model import fused
-
 
 class ConvModule(nn.Module):
     """mmcv ``ConvModule`` with BN and ReLU: Conv (no bias) -> BatchNorm2d -> ReLU.
@@ -36,8 +34,6 @@ class ConvModule(nn.Module):
         self.activate = nn.ReLU(inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if fused.active(self):
-            return fused.conv_bn_act(self, x)
         return self.activate(self.bn(self.conv(x)))
 
 
@@ -54,8 +50,6 @@ class ConvBlock(nn.Module):
         self.activation = nn.ReLU(inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if fused.active(self):
-            return fused.conv_bn_act(self, x)
         return self.activation(self.norm(self.conv(x)))
 
 
@@ -91,8 +85,6 @@ class BasicBlock(nn.Module):
         self.downsample = nn.Conv2d(in_channels, out_channels, 3, stride, padding=1) if needs_shortcut else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if fused.active(self):
-            return fused.basic_block(self, x)
         identity = x if self.downsample is None else self.downsample(x)
         out = self.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
@@ -134,8 +126,6 @@ class Bottleneck(nn.Module):
             self.projection = nn.Sequential(skip)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if fused.active(self):
-            return fused.bottleneck(self, x)
         residual = self.layers(x)
         if self.projection is None:
             return residual + x

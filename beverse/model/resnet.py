@@ -8,7 +8,6 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from beverse.config import ResNetConfig
-from beverse.model import fused
 
 BLOCKS_PER_STAGE: dict[int, tuple[int, int, int, int]] = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
 STEM_STRIDE = 4
@@ -34,8 +33,6 @@ class BasicBlock(nn.Module):
                 nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False), nn.BatchNorm2d(out_channels))
 
     def forward(self, x: Tensor) -> Tensor:
-        if fused.active(self):
-            return fused.basic_block(self, x)
         identity = x if self.downsample is None else self.downsample(x)
         out = self.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
@@ -87,10 +84,7 @@ class ResNet(nn.Module):
 
     def forward(self, x: Tensor) -> list[Tensor]:
         """``[B, 3, H, W]`` -> list of feature maps, one per out_index (in that order)."""
-        if fused.active(self):  # channels-last, stem BN folded (beverse.model.fused)
-            x = self.maxpool(fused.conv_bn_relu(self.conv1, self.bn1, fused.to_cl(x)))
-        else:
-            x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         outs: dict[int, Tensor] = {}
         last = max(self.out_indices)
         for i, layer in enumerate(self.layers[: last + 1]):

@@ -10,7 +10,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from beverse.config import TaskEncoderConfig
-from beverse.model import fused
 from beverse.model.layers import BasicBlock
 
 
@@ -44,7 +43,7 @@ class Up(nn.Module):
     def forward(self, deep: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
         deep = _upsample_to(deep, skip.shape[-2:])
         x = torch.cat([skip, deep], dim=1)
-        return fused.sequential(self.conv, x) if fused.active(self) else self.conv(x)
+        return self.conv(x)
 
 
 class BevEncode(nn.Module):
@@ -80,11 +79,6 @@ class BevEncode(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if fused.active(self):
-            return fused.to_std(self._forward(fused.to_cl(x)))
-        return self._forward(x)
-
-    def _forward(self, x: torch.Tensor) -> torch.Tensor:
         size = x.shape[-2:]
         feats = []
         for stage in self.layers:
@@ -92,4 +86,4 @@ class BevEncode(nn.Module):
             feats.append(x)
         x = self.up1(feats[-1], feats[0])
         x = _upsample_to(x, size)
-        return fused.sequential(self.up2[1:], x) if fused.active(self) else self.up2[1:](x)
+        return self.up2[1:](x)

@@ -10,7 +10,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from beverse.config import BEVGrid, TemporalConfig
-from beverse.model import fused
 from beverse.geometry import invert_rigid, pose_vec_to_mat, warp_bev
 
 
@@ -134,13 +133,8 @@ class Temporal3DConvModel(nn.Module):
             x = torch.cat([x, poses], 2)
         if img_is_valid is not None:
             x = fill_invalid_past(x, img_is_valid[:, :s])
-        if fused.active(self):  # present frame only, same function (beverse.model.fused)
-            y = fused.temporal_blocks(self.model, x)
-            return y + x0[:, -1] if self.cfg.skip_connection else y
-        y = self.model(x.permute(0, 2, 1, 3, 4)).permute(0, 2, 1, 3, 4)
-        if self.cfg.skip_connection:
-            y = y + x0
-        return y[:, -1]
+        y = self.model(x.permute(0, 2, 1, 3, 4))[:, :, -1]  # [B, C, S, H, W] -> present frame [B, C, H, W]
+        return y + x0[:, -1] if self.cfg.skip_connection else y
 
 
 def fill_invalid_past(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

@@ -5,6 +5,8 @@ keyframe (BEV-augmented in training). BEV output layout ``[C, H = y cells, W = x
 """
 from __future__ import annotations
 
+import contextlib
+
 from collections import OrderedDict
 from dataclasses import dataclass
 import hashlib
@@ -200,9 +202,14 @@ class TransformerLSS(nn.Module):
 
         depth ``[F, N, D, fH, fW]``, context ``[F, N, C, fH, fW]``, cams with leading dims ``[F, N]``
         -> ``[F, C, H, W]`` in each frame's ego frame. Uses the cached sparse plan when no gradient is needed,
-        the differentiable ``index_add_`` path otherwise; both sum the same points.
+        the differentiable ``index_add_`` path otherwise; both sum the same points. The pooling always runs in
+        float32 (under bf16 / fp16 autocast the inputs are cast up and autocast is off inside: the sparse-CSR matmul
+        has no bf16 kernel, and sums of thousands of points need the mantissa); the output is float32.
         """
-        if torch.is_grad_enabled() and (depth.requires_grad or context.requires_grad):
-            ranks = voxel_ranks(self.geometry(cams), self.grid)
-            return bev_pool_index_add(depth, context, ranks, self.grid)
-        return torch.stack([self._plan(cams.frame(i))(depth[i], context[i]) for i in range(depth.shape[0])])
+        kind = depth.device.type
+        with torch.autocast(kind, enabled=False) if kind in ("cpu", "cuda") else contextlib.nullcontext():
+            depth, context = depth.float(), context.float()
+            if torch.is_grad_enabled() and (depth.requires_grad or context.requires_grad):
+                ranks = voxel_ranks(self.geometry(cams), self.grid)
+                return bev_pool_index_add(depth, context, ranks, self.grid)
+            return torch.stack([self._plan(cams.frame(i))(depth[i], context[i]) for i in range(depth.shape[0])])

@@ -9,7 +9,6 @@ import torch
 from torch import nn
 
 from beverse.config import DetHeadConfig
-from beverse.model import fused
 from beverse.model.layers import ConvModule
 
 COMMON_HEADS: tuple[tuple[str, int], ...] = (("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2))
@@ -66,7 +65,5 @@ class CenterHead(nn.Module):
             getattr(head, HEATMAP)[-1].bias.fill_(value)
 
     def forward(self, x: torch.Tensor) -> list[dict[str, torch.Tensor]]:
-        if fused.active(self):
-            return fused.center_head(self, x)
         x = self.shared_conv(x)
         return [head(x) for head in self.task_heads]

@@ -9,7 +9,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from beverse.model import fused
 from beverse.model.layers import Bottleneck, ConvBlock
 
 OFFSET_PRED_INIT_STD = 0.02
@@ -90,8 +89,6 @@ class ResFuturePrediction(nn.Module):
         return self.offset_pred(self.offset_conv(torch.cat([latent, state], dim=1)))
 
     def forward(self, latent: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        if self.flow_warp and len(self.gru_cells) == 1 and fused.active(self):
-            return fused.res_future_prediction(self, latent, state)
         future_states = []
         for _ in range(self.n_future):
             moved = warp_with_flow(state, self.predict_flow(latent, state)) if self.flow_warp else state

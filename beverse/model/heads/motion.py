@@ -9,7 +9,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from beverse.config import MotionHeadConfig
-from beverse.model import fused
 from beverse.model.heads.distributions import DistributionModule
 from beverse.model.heads.future_prediction import FuturePrediction, ResFuturePrediction
 from beverse.model.layers import conv_bn_relu_head
@@ -72,8 +71,6 @@ class MotionHead(nn.Module):
         """``states [B, T, C, H, W] -> {key: [B, T, k, H, W]}``, heads shared over frames."""
         batch, frames = states.shape[:2]
         flat = states.flatten(0, 1)
-        if fused.active(self):
-            return {key: y.view(batch, frames, *y.shape[1:]) for key, y in fused.task_heads(self.task_heads, flat).items()}
         out = {}
         for key, head in self.task_heads.items():
             y = head(flat)
@@ -116,8 +113,6 @@ class MotionHead(nn.Module):
         instance_flow [B, T, 2, H, W] (multi-frame only), plus present/future mu/log_sigma [B, L, h, w] in training
         when labels are given.
         """
-        if fused.active(self):
-            x = fused.to_cl(x)
         if self.n_future == 0:
             return self.apply_task_heads(x.unsqueeze(1))
         sample, distributions = self.distribution_forward(x, future_distribution_inputs, noise)

@@ -5,7 +5,6 @@ import torch
 from torch import nn
 
 from beverse.config import MapHeadConfig
-from beverse.model import fused
 from beverse.model.layers import conv_bn_relu_head
 
 SEMANTIC_SEG = "semantic_seg"
@@ -24,6 +23,4 @@ class MapHead(nn.Module):
         self.task_heads = nn.ModuleDict({SEMANTIC_SEG: conv_bn_relu_head(in_channels, in_channels, cfg.num_classes)})
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if fused.active(self):
-            return fused.task_heads(self.task_heads, x)[SEMANTIC_SEG]
         return self.task_heads[SEMANTIC_SEG](x)
