@@ -24,6 +24,9 @@ class Health(BaseModel):
     checkpoint: str | None
     dataset: str
     viewers: dict[str, str | None]
+    viewer_problems: dict[str, str] = Field(default_factory=dict,
+                                            description="why a viewer is not running (its own error output)")
+    queue: dict[str, int] = Field(default_factory=dict, description="model queue: pending, limit, rejected, ...")
 
 
 class SceneOut(BaseModel):

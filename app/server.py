@@ -27,6 +27,7 @@ from app.api import create_app
 from app.dataset_view import DatasetView, SampleSource
 from app.recordings import DEFAULT_QUOTA_BYTES, RecordingStore
 from app.security import AccessPolicy, install_viser_guard
+from app.worker import DEFAULT_MAX_PENDING
 from app.session import DEFAULT_CACHE_BYTES, ModelSession
 from app.studio import Studio, ViewerLinks
 from viewers.rerun_live import DEFAULT_MEMORY_LIMIT, RerunLive
@@ -66,6 +67,8 @@ class ServerOptions:
     it on loopback."""
     policy: AccessPolicy | None = None
     """Who may use the servers (default: the loopback policy of ``host``)."""
+    max_pending: int = DEFAULT_MAX_PENDING
+    """HTTP model requests queued or running at once (past it: 503 + Retry-After)."""
 
     def access_policy(self) -> AccessPolicy:
         return self.policy if self.policy is not None else AccessPolicy.create(self.host)
@@ -91,8 +94,7 @@ def probe_port(host: str, port: int) -> str | None:
     with socket.socket(family, socket.SOCK_STREAM) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn, viser and rerun bind
         try:
-            s.bind((host, port))
-            s.listen(1)
+            s.bind((host, port))  # (no listen: nothing is ever accepted here; Linux refuses the bind already)
         except OSError as exc:
             return exc.strerror or str(exc)
     return None
@@ -171,7 +173,7 @@ def build_studio(model: BEVerse, dataset: SampleSource, options: ServerOptions, 
             print(f"WARNING: {links.problems['rerun']}; continuing without it", file=sys.stderr)
             live = None
     studio = Studio(session, RecordingStore(options.recordings, quota_bytes=options.recordings_quota_bytes), live,
-                    links, dataset_label)
+                    links, dataset_label, max_pending=options.max_pending)
     register(studio.close)
     viser_app = None
     if options.viser_port is not None:

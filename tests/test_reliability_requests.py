@@ -175,10 +175,10 @@ def _raw(port: int, data: bytes) -> bytes:
 
 @pytest.mark.parametrize("data, status", [
     (b"GARBAGE\r\n\r\n", b"400"),
-    (b"PUT /api/grids HTTP/1.1\r\nHost: x\r\nContent-Length: abc\r\n\r\n{}", b"400"),
-    (b"PUT /api/grids HTTP/1.1\r\nHost: x\r\nContent-Length: 99999999999\r\nContent-Type: application/json\r\n\r\n{",
+    (b"PUT /api/grids HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: abc\r\n\r\n{}", b"400"),
+    (b"PUT /api/grids HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 99999999999\r\nContent-Type: application/json\r\n\r\n{",
      b"413"),
-    (b"POST /api/recordings HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\nzz\r\n", b"400"),
+    (b"POST /api/recordings HTTP/1.1\r\nHost: 127.0.0.1\r\nTransfer-Encoding: chunked\r\n\r\nzz\r\n", b"400"),
 ])
 def test_malformed_http_is_refused(served, data, status):
     port = int(served[0].url.rsplit(":", 1)[1])

@@ -75,7 +75,11 @@ def test_no_source_binds_all_interfaces():
                 assert any(k.arg == "host" for k in node.keywords), f"{where}: {owner}.{name} without host="
             if name == "bind" and node.args and isinstance(node.args[0], ast.Tuple):
                 host = node.args[0].elts[0]
-                assert isinstance(host, ast.Constant) and host.value == "127.0.0.1", where
+                # a literal loopback address, or the user's --host handed down as ``host`` (port checks and the
+                # API socket of ``beverse serve``; its default is checked above, the live sockets below)
+                assert (isinstance(host, ast.Constant) and host.value == "127.0.0.1") or (
+                    isinstance(host, ast.Name) and host.id == "host"
+                    and path.relative_to(REPO).as_posix() in ("app/cli.py", "app/server.py")), where
     assert servers >= 4  # uvicorn.run (CLI), uvicorn.Config (thread), ViserServer (studio, export, bench)
 
 
@@ -126,7 +130,7 @@ def test_non_loopback_host_needs_the_flag_and_warns(tmp_path):
     assert refused.returncode == 2 and "not a loopback address" in refused.stderr and "--allow-remote" in \
         refused.stderr
     warned = _run_serve("--host", "0.0.0.0", "--allow-remote", "--dataroot", str(tmp_path / "none"))
-    assert "WARNING: serving on 0.0.0.0" in warned.stderr and "no authentication" in warned.stderr
+    assert "WARNING: serving on 0.0.0.0" in warned.stderr and "access token" in warned.stderr
     assert warned.returncode == 2  # the missing dataroot then stops it: nothing was served
     assert "Traceback" not in refused.stderr + warned.stderr
 
