@@ -101,10 +101,14 @@ class _SampleData(msgspec.Struct):
     height: int = 0
 
 
+_Vec3 = tuple[float, float, float]
+_Vec4 = tuple[float, float, float, float]
+
+
 class _EgoPose(msgspec.Struct):
     token: str
-    translation: list[float]
-    rotation: list[float]
+    translation: _Vec3
+    rotation: _Vec4
     timestamp: int
 
 
@@ -114,9 +118,9 @@ class _Annotation(msgspec.Struct):
     instance_token: str
     visibility_token: str
     attribute_tokens: list[str]
-    translation: list[float]
-    size: list[float]
-    rotation: list[float]
+    translation: _Vec3
+    size: _Vec3
+    rotation: _Vec4
     prev: str
     next: str
     num_lidar_pts: int = 0
@@ -131,10 +135,6 @@ class _Instance(msgspec.Struct):
 _STRUCTS: dict[str, type[msgspec.Struct]] = {
     "sample": _Sample, "sample_data": _SampleData, "ego_pose": _EgoPose, "sample_annotation": _Annotation,
     "instance": _Instance,
-}
-_VECTOR_FIELDS: dict[str, dict[str, int]] = {
-    "ego_pose": {"translation": 3, "rotation": 4},
-    "sample_annotation": {"translation": 3, "size": 3, "rotation": 4},
 }
 
 
@@ -256,7 +256,16 @@ class _Builder:
             except msgspec.ValidationError:
                 chunk = self._convert_each(name, [msgspec.json.decode(r) for r in part], start)
             self.bar.update(len(blob))
-            yield start, self._set_aside(name, chunk, start)
+            yield start, chunk
+
+    def all_records(self, name: str) -> list[Any]:
+        """All typed records of a table in file order; irregular ones replaced by their placeholders."""
+        out: list[Any] = []
+        for off, chunk in self.records(name):
+            if None in chunk:
+                chunk = [r if r is not None else self.placeholder(name, off + i) for i, r in enumerate(chunk)]
+            out.extend(chunk)
+        return out
 
     def _generic_records(self, name: str, data: bytes) -> Iterable[tuple[int, list[Any]]]:
         path = self.path(name)
@@ -266,7 +275,7 @@ class _Builder:
             raise DataError(f"corrupt JSON file {path}: {exc}") from exc
         check_records(path, records, REQUIRED_FIELDS[name])
         self.bar.update(len(data))
-        yield 0, self._set_aside(name, self._convert_each(name, records, 0), 0)
+        yield 0, self._convert_each(name, records, 0)
 
     def _convert_each(self, name: str, records: list[Any], offset: int) -> list[Any]:
         """Typed records one by one; a record of the wrong types is kept verbatim (served as is)."""
@@ -281,22 +290,13 @@ class _Builder:
                 out.append(None)
         return out
 
-    def _set_aside(self, name: str, chunk: list[Any], offset: int) -> list[Any]:
-        vectors = _VECTOR_FIELDS.get(name)
-        if vectors:
-            for i, rec in enumerate(chunk):
-                if rec is not None and any(len(getattr(rec, f)) != n for f, n in vectors.items()):
-                    self.irregular.setdefault(name, {})[offset + i] = msgspec.to_builtins(rec)
-                    chunk[i] = None
-        return chunk
-
     def placeholder(self, name: str, row: int) -> Any:
         """A typed stand-in (token only, NaN/zero fields) for an irregular record in the columns."""
         raw = self.irregular[name][row]
         token = raw.get("token") if isinstance(raw, dict) else None
         if not isinstance(token, str):
             raise DataError(f"corrupt table {self.path(name)}: record {row} has a token that is not a string")
-        nan3, nan4 = [float("nan")] * 3, [float("nan")] * 4
+        nan3, nan4 = (float("nan"),) * 3, (float("nan"),) * 4
         if name == "sample_annotation":
             return _Annotation(token, "", "", "", [], nan3, nan3, nan4, "", "")
         if name == "ego_pose":
@@ -388,117 +388,91 @@ def _build_into(root: Path, out: Path, bar: Any) -> dict[str, Any]:
         return sensor["channel"]
 
     # -- instance ----------------------------------------------------------------------------------------------
-    inst_tok: list[str] = []
-    inst_cat: list[str] = []
-    for off, chunk in b.records("instance"):
-        for i, r in enumerate(chunk):
-            r = r if r is not None else b.placeholder("instance", off + i)
-            inst_tok.append(r.token)
-            inst_cat.append(r.category_token)
-    b.save_lookup("instance", _str_column(inst_tok))
-    b.save("instance.category_token", _str_column(inst_cat))
-    del inst_tok, inst_cat
+    inst = b.all_records("instance")
+    b.save_lookup("instance", _str_column([r.token for r in inst]))
+    b.save("instance.category_token", _str_column([r.category_token for r in inst]))
+    del inst
 
     # -- sample ------------------------------------------------------------------------------------------------
-    cols: dict[str, list[Any]] = {k: [] for k in ("token", "timestamp", "scene_token", "prev", "next")}
-    for off, chunk in b.records("sample"):
-        for i, r in enumerate(chunk):
-            r = r if r is not None else b.placeholder("sample", off + i)
-            for k in cols:
-                cols[k].append(getattr(r, k))
-    sample_tokens = _str_column(cols["token"])
+    smp = b.all_records("sample")
+    sample_tokens = _str_column([r.token for r in smp])
     b.save_lookup("sample", sample_tokens)
-    b.save("sample.timestamp", np.asarray(cols["timestamp"], np.int64))
+    b.save("sample.timestamp", np.asarray([r.timestamp for r in smp], np.int64))
     for k in ("scene_token", "prev", "next"):
-        b.save(f"sample.{k}", _str_column(cols[k]))
+        b.save(f"sample.{k}", _str_column([getattr(r, k) for r in smp]))
     n_sample = len(sample_tokens)
     s_sorted = np.load(out / "sample.sorted.npy")
     s_order = np.load(out / "sample.order.npy")
-    del cols
+    del smp
 
     # -- sample_data: validate every record, keep the key frames -------------------------------------------------
     channels: dict[str, int] = {}
     chan_of_cs: dict[str, int] = {}
-    kf: dict[str, list[Any]] = {k: [] for k in ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token",
-                                               "filename", "timestamp", "width", "height")}
-    kf_channel: list[int] = []
+    kf_all: list[_SampleData] = []
     for off, chunk in b.records("sample_data"):
-        for i, r in enumerate(chunk):
-            if r is None:
-                raw = b.irregular["sample_data"][off + i]
-                raise DataError(f"corrupt table {root / 'sample_data.json'}: record {off + i} "
-                                f"({raw.get('token')!r}) has fields of the wrong type")
-            c = chan_of_cs.get(r.calibrated_sensor_token)
-            if c is None:
-                name = channel_of_cs(r.calibrated_sensor_token)
-                c = chan_of_cs[r.calibrated_sensor_token] = channels.setdefault(name, len(channels))
-            if r.is_key_frame:
-                for k in kf:
-                    kf[k].append(getattr(r, k))
-                kf_channel.append(c)
-    kf_sample = _lookup_rows(s_sorted, s_order, _str_column(kf["sample_token"]))
+        if None in chunk:
+            j = chunk.index(None)
+            raw = b.irregular["sample_data"][off + j]
+            raise DataError(f"corrupt table {root / 'sample_data.json'}: record {off + j} "
+                            f"({raw.get('token')!r}) has fields of the wrong type")
+        for cs_token in {r.calibrated_sensor_token for r in chunk}.difference(chan_of_cs):
+            chan_of_cs[cs_token] = channels.setdefault(channel_of_cs(cs_token), len(channels))
+        kf_all.extend(r for r in chunk if r.is_key_frame)
+    kf_channel = np.asarray([chan_of_cs[r.calibrated_sensor_token] for r in kf_all], np.int64)
+    kf_sample_tokens = [r.sample_token for r in kf_all]
+    kf_sample = _lookup_rows(s_sorted, s_order, _str_column(kf_sample_tokens))
     if (kf_sample < 0).any():
         j = int(np.flatnonzero(kf_sample < 0)[0])
-        raise DataError(f"corrupt table {root / 'sample_data.json'}: record {kf['token'][j]} refers to unknown "
-                        f"sample {kf['sample_token'][j]}")
-    b.save_lookup("sample_data", _str_column(kf["token"]))
+        raise DataError(f"corrupt table {root / 'sample_data.json'}: record {kf_all[j].token} refers to unknown "
+                        f"sample {kf_sample_tokens[j]}")
+    b.save_lookup("sample_data", _str_column([r.token for r in kf_all]))
     for k in ("sample_token", "ego_pose_token", "calibrated_sensor_token", "filename"):
-        b.save(f"sample_data.{k}", _str_column(kf[k]))
+        b.save(f"sample_data.{k}", _str_column([getattr(r, k) for r in kf_all]))
     for k in ("timestamp", "width", "height"):
-        b.save(f"sample_data.{k}", np.asarray(kf[k], np.int64))
+        b.save(f"sample_data.{k}", np.asarray([getattr(r, k) for r in kf_all], np.int64))
     keyframes = np.full((n_sample, max(len(channels), 1)), -1, np.int64)
     # rows grow in file order, so the maximum is the last key frame of a (sample, channel): the devkit's dict keeps it
-    np.maximum.at(keyframes, (kf_sample, np.asarray(kf_channel, np.int64)), np.arange(len(kf_channel)))
+    np.maximum.at(keyframes, (kf_sample, kf_channel), np.arange(len(kf_all)))
     b.save("sample.keyframes", keyframes)
-    needed_poses = set(kf["ego_pose_token"])
-    del kf, kf_channel, kf_sample
+    needed_poses = {r.ego_pose_token for r in kf_all}
+    del kf_all, kf_channel, kf_sample, kf_sample_tokens
 
     # -- ego_pose: the key frames' poses -------------------------------------------------------------------------
-    ep_tok: list[str] = []
-    ep_t: list[Any] = []
-    ep_r: list[Any] = []
-    ep_ts: list[int] = []
+    poses: list[_EgoPose] = []
     ep_irregular: dict[int, dict[str, Any]] = {}
     for off, chunk in b.records("ego_pose"):
+        if None not in chunk:
+            poses.extend(r for r in chunk if r.token in needed_poses)
+            continue
         for i, r in enumerate(chunk):
             if r is None:
-                raw = b.irregular["ego_pose"].pop(off + i)
-                if raw.get("token") in needed_poses:
-                    ep_irregular[len(ep_tok)] = raw
-                    r = _EgoPose(raw["token"], [float("nan")] * 3, [float("nan")] * 4, 0)
-                else:
+                raw = b.irregular["ego_pose"][off + i]
+                token = raw.get("token") if isinstance(raw, dict) else None
+                if not (isinstance(token, str) and token in needed_poses):
                     continue
+                ep_irregular[len(poses)] = raw
+                r = b.placeholder("ego_pose", off + i)
             elif r.token not in needed_poses:
                 continue
-            ep_tok.append(r.token)
-            ep_t.append(r.translation)
-            ep_r.append(r.rotation)
-            ep_ts.append(r.timestamp)
+            poses.append(r)
     b.irregular["ego_pose"] = ep_irregular
-    b.save_lookup("ego_pose", _str_column(ep_tok))
-    b.save("ego_pose.translation", np.asarray(ep_t, np.float64).reshape(-1, 3))
-    b.save("ego_pose.rotation", np.asarray(ep_r, np.float64).reshape(-1, 4))
-    b.save("ego_pose.timestamp", np.asarray(ep_ts, np.int64))
-    del ep_tok, ep_t, ep_r, ep_ts, needed_poses
+    b.save_lookup("ego_pose", _str_column([r.token for r in poses]))
+    b.save("ego_pose.translation", np.asarray([r.translation for r in poses], np.float64).reshape(-1, 3))
+    b.save("ego_pose.rotation", np.asarray([r.rotation for r in poses], np.float64).reshape(-1, 4))
+    b.save("ego_pose.timestamp", np.asarray([r.timestamp for r in poses], np.int64))
+    del poses, needed_poses
 
     # -- sample_annotation ---------------------------------------------------------------------------------------
-    a: dict[str, list[Any]] = {k: [] for k in ("token", "sample_token", "instance_token", "visibility_token",
-                                              "translation", "size", "rotation", "prev", "next", "num_lidar_pts",
-                                              "num_radar_pts")}
+    anns = b.all_records("sample_annotation")
+    for i in b.irregular.get("sample_annotation", {}):
+        raw = b.irregular["sample_annotation"][i]
+        anns[i].sample_token = raw.get("sample_token") if isinstance(raw.get("sample_token"), str) else ""
+        if not anns[i].sample_token:
+            raise DataError(f"corrupt table {root / 'sample_annotation.json'}: record {anns[i].token} refers to "
+                            f"unknown sample {raw.get('sample_token')}")
     attr_sets: dict[tuple[str, ...], int] = {}
-    a_attr: list[int] = []
-    for off, chunk in b.records("sample_annotation"):
-        for i, r in enumerate(chunk):
-            if r is None:
-                raw = b.irregular["sample_annotation"][off + i]
-                r = b.placeholder("sample_annotation", off + i)
-                r.sample_token = raw.get("sample_token") if isinstance(raw.get("sample_token"), str) else ""
-                if not r.sample_token:
-                    raise DataError(f"corrupt table {root / 'sample_annotation.json'}: record {r.token} refers to "
-                                    f"unknown sample {raw.get('sample_token')}")
-            for k in a:
-                a[k].append(getattr(r, k))
-            a_attr.append(attr_sets.setdefault(tuple(r.attribute_tokens), len(attr_sets)))
+    a_attr = [attr_sets.setdefault(tuple(r.attribute_tokens), len(attr_sets)) for r in anns]
+    a = {k: [getattr(r, k) for r in anns] for k in ("token", "sample_token", "prev", "next")}
     ann_tokens = _str_column(a["token"])
     ann_sample = _lookup_rows(s_sorted, s_order, _str_column(a["sample_token"]))
     if (ann_sample < 0).any():
@@ -507,14 +481,17 @@ def _build_into(root: Path, out: Path, bar: Any) -> dict[str, Any]:
                         f"unknown sample {a['sample_token'][j]}")
     b.save_lookup("sample_annotation", ann_tokens)
     b.save("sample_annotation.sample", ann_sample)
-    for k in ("instance_token", "visibility_token", "prev", "next"):
+    for k in ("instance_token", "visibility_token"):
+        b.save(f"sample_annotation.{k}", _str_column([getattr(r, k) for r in anns]))
+    for k in ("prev", "next"):
         b.save(f"sample_annotation.{k}", _str_column(a[k]))
-    trans = np.asarray(a["translation"], np.float64).reshape(-1, 3)
+    trans = np.asarray([r.translation for r in anns], np.float64).reshape(-1, 3)
     b.save("sample_annotation.translation", trans)
-    b.save("sample_annotation.size", np.asarray(a["size"], np.float64).reshape(-1, 3))
-    b.save("sample_annotation.rotation", np.asarray(a["rotation"], np.float64).reshape(-1, 4))
-    b.save("sample_annotation.num_lidar_pts", np.asarray(a["num_lidar_pts"], np.int64))
-    b.save("sample_annotation.num_radar_pts", np.asarray(a["num_radar_pts"], np.int64))
+    b.save("sample_annotation.size", np.asarray([r.size for r in anns], np.float64).reshape(-1, 3))
+    b.save("sample_annotation.rotation", np.asarray([r.rotation for r in anns], np.float64).reshape(-1, 4))
+    b.save("sample_annotation.num_lidar_pts", np.asarray([r.num_lidar_pts for r in anns], np.int64))
+    b.save("sample_annotation.num_radar_pts", np.asarray([r.num_radar_pts for r in anns], np.int64))
+    del anns
     b.save("sample_annotation.attributes", np.asarray(a_attr, np.int64))
     # sample['anns']: annotation rows grouped by sample, file order inside a sample (stable sort)
     by_sample = np.argsort(ann_sample, kind="stable")
@@ -524,7 +501,7 @@ def _build_into(root: Path, out: Path, bar: Any) -> dict[str, Any]:
     b.save("sample.ann_offsets", offsets)
     # devkit box_velocity, vectorised with the same float64 operations; rows it cannot reproduce are left to the
     # generic TableReader.box_velocity (which raises the plain reader's errors)
-    a_sorted, a_order = ann_tokens[np.argsort(ann_tokens, kind="stable")], np.argsort(ann_tokens, kind="stable")
+    a_sorted, a_order = np.load(out / "sample_annotation.sorted.npy"), np.load(out / "sample_annotation.order.npy")
     prev_s, next_s = _str_column(a["prev"]), _str_column(a["next"])
     has_prev, has_next = prev_s != b"", next_s != b""
     prev_row = _lookup_rows(a_sorted, a_order, prev_s)
