@@ -2,9 +2,10 @@
 
 * **recompute-all**: ``model(batch)``: all S x 6 images through the image-view encoder, lift + splat of every frame,
   temporal model, multi-task head.
-* **streaming** (what the studio does per new keyframe): the past frames' per-frame BEV maps come from a cache (here:
-  those of the recompute-all run of the same batch); only the new frame's 6 images are encoded, lifted and splatted,
-  then the temporal model and the heads run. Its outputs are checked against recompute-all.
+* **streaming** (what the studio does per new keyframe, with the studio's own implementation,
+  :class:`beverse.streaming.StreamingForward`): the past frames' per-frame BEV maps come from its cache (here: those
+  of the recompute-all run of the same batch); only the new frame's 6 images are encoded, lifted and splatted, then
+  the temporal model and the heads run. Its outputs are checked against recompute-all.
 * **re-decode**: after a grid change of one task (its x range shifted by 5 cells: same cell count as the trained
   grid), only that task runs again from the cached present BEV (and cached shared feature):
   ``model.decode(out, grids, tasks=(task,))``. Checked: re-decoding on the unchanged grid reproduces the outputs.
@@ -33,7 +34,8 @@ from bench.common import emit, machine, peak_rss_mib, table
 from beverse.config import PRESETS, BEVGrid, get_config
 from beverse.info import count_flops
 from beverse.inference.fuse import fuse
-from beverse.model.beverse import BEVerse, StageOutputs, camera_geometry
+from beverse.model.beverse import BEVerse, StageOutputs
+from beverse.streaming import CALIBRATION_KEYS, Kind, StreamingForward
 from beverse.testing import random_batch
 
 try:  # post-processing may not exist in every checkout
@@ -53,29 +55,20 @@ def shifted_grid(grid: BEVGrid, cells: int = 5) -> BEVGrid:
     return replace(grid, xbound=(grid.xbound[0] + d, grid.xbound[1] + d, grid.xbound[2]))
 
 
-def _frame(batch: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]:
-    return {k: batch[k][:, sl] for k in ("imgs", "rots", "trans", "intrins", "post_rots", "post_trans")}
-
-
 def streaming_forward(model: BEVerse, batch: dict[str, Any], past_bev: torch.Tensor) -> StageOutputs:
-    """One new keyframe with the past frames' BEV ``[B, S-1, C, H, W]`` cached (timings per stage in the result)."""
-    out = StageOutputs()
-    t = out.timings
-    new = _frame(batch, slice(-1, None))
-    t0 = time.perf_counter()
-    feats = model.image_view_encoder(new["imgs"])
-    t1 = time.perf_counter()
-    depth, context = model.lift(feats)
-    bev_new = model.splat(depth, context, camera_geometry(new))
-    t2 = time.perf_counter()
-    out.image_features, out.depth, out.context = feats, depth, context
-    out.bev_frames = torch.cat([past_bev, bev_new], dim=1)
-    out.present_bev = model.spatio_temporal(out.bev_frames, batch["future_egomotions"], batch.get("img_is_valid"),
-                                            batch.get("aug_transform"))
-    t3 = time.perf_counter()
-    t.update(image_encoder=t1 - t0, view_transformer=t2 - t1, temporal=t3 - t2)
-    model.decode(out)
-    return out
+    """One new keyframe through the studio's streamed forward (:class:`beverse.streaming.StreamingForward`): the
+    past frames' BEV ``[1, S-1, C, H, W]`` sit in its cache as the studio holds them, the new frame's 6 images are
+    encoded, lifted and splatted, then the temporal model and every head run (timings per stage in the result)."""
+    if batch["imgs"].shape[0] != 1:
+        raise ValueError("the streamed forward takes one sample (batch 1)")
+    stream = StreamingForward(model)
+    s = batch["imgs"].shape[1]
+    keys = [f"past-{i}" for i in range(s - 1)] + ["present"]
+    for i, key in enumerate(keys[:-1]):
+        stream.cache.put((Kind.BEV_FRAME, key), past_bev[0, i])
+    item = {k: batch[k][0] for k in (*CALIBRATION_KEYS, "imgs", "future_egomotions", "img_is_valid", "aug_transform")
+            if batch.get(k) is not None}
+    return stream.forward_item(item, keys, timings={}, cache_outputs=False)
 
 
 def postprocess(model: BEVerse, outputs: dict[str, Any]) -> dict[str, float]:

@@ -96,3 +96,23 @@ def test_bench_viewer_quick():
 
 def _viewers_present() -> bool:
     return all((ROOT / "viewers" / f).is_file() for f in ("frame_builder.py", "viser_scene.py", "rerun_log.py"))
+
+
+def test_bench_studio_quick():
+    """The user-action benchmark on sample_data: the documented medians, and each action sent only what it changed."""
+    res = run_bench("studio", "--config", "nano", "--device", "cpu", timeout=600.0)
+    assert res["bench"] == "studio" and res["device"] == "cpu"
+    for key in ("grid_change_ms", "sample_step_ms", "display_toggle_ms", "probe_ms"):
+        assert res[key] > 0, key
+    assert res["grid_change_vs_sample_step"] == pytest.approx(res["grid_change_ms"] / res["sample_step_ms"])
+    by_action = {a["action"]: a for a in res["actions"]}
+    assert by_action["map x range"]["sent"] == ["/bev/map_pred"]  # the map layer's node, nothing else
+    assert by_action["map shows gt"]["sent"] == ["/bev/map_gt"]  # first shown: created once
+    assert "cameras" in by_action["sample 1"]["sent"] and "points" in by_action["sample 1"]["sent"]
+    assert all(not a["sent"] or a["kind"] != "display_toggle" or a["sent"][0].startswith("/bev/")
+               for a in res["actions"])
+    work = res["work"]
+    assert work["images_encoded"] == 12, "sample 0 (its frames all the same keyframe) and sample 1: 6 images each"
+    # 2 samples x every task, + one map x-range move and one detection y-range move (quick: no motion move)
+    assert work["decoder_runs"] == {"map": 3, "3dod": 3, "motion": 2}
+    assert res["rerun"]["errors"] == [] and res["rerun"]["recordings_opened"] == 1 and res["rerun"]["parts"] == 2

@@ -19,26 +19,33 @@ def draw_boxes(image: np.ndarray, cam: CameraView, boxes: Boxes, color: tuple[in
     out = np.ascontiguousarray(image.copy())
     segs, owner = projected_box_segments(boxes.centers, boxes.sizes, boxes.yaw, cam.cam_to_ego, cam.intrinsic,
                                          image.shape[:2])
-    cols = class_colors(boxes.labels[owner]) if color is None else np.tile(color, (len(segs), 1))
-    for (a, b), c in zip(segs, cols):
-        pa = (int(np.clip(a[0], -1e4, 1e4)), int(np.clip(a[1], -1e4, 1e4)))
-        pb = (int(np.clip(b[0], -1e4, 1e4)), int(np.clip(b[1], -1e4, 1e4)))
-        cv2.line(out, pa, pb, tuple(int(x) for x in c), 1, cv2.LINE_AA)
+    if not len(segs):
+        return out
+    pts = np.clip(np.round(segs), -1e4, 1e4).astype(np.int32).reshape(-1, 2, 1, 2)  # [k, 2 ends, 1, xy]
+    cols = class_colors(boxes.labels[owner]) if color is None else np.tile(np.asarray(color, np.uint8), (len(segs), 1))
+    uniq, which = np.unique(cols.reshape(-1, 3), axis=0, return_inverse=True)
+    for k, c in enumerate(uniq):
+        cv2.polylines(out, list(pts[which.reshape(-1) == k]), False, tuple(int(x) for x in c), 1, cv2.LINE_AA)
     return out
 
 
-def camera_panel(cam: CameraView, pred: Boxes, gt: Boxes | None, probe_uv: tuple[float, float] | None = None
-                 ) -> np.ndarray:
-    """``[H, 3 W + 2 sep, 3]`` uint8: image (GT blue, predictions by class, probe pixel as a ring), expected depth,
-    entropy."""
+def depth_strip(cam: CameraView) -> np.ndarray:
+    """``[H, 2 W + 2 sep, 3]``: separator, expected depth, separator, entropy (turbo, upsampled to the image)."""
     h, w = cam.image.shape[:2]
-    img = cam.image
-    if gt is not None:
-        img = draw_boxes(img, cam, gt, GT_BOX_COLOR)
-    img = draw_boxes(img, cam, pred, None)
-    if probe_uv is not None:
-        cv2.circle(img, (int(round(probe_uv[0])), int(round(probe_uv[1]))), 5, (255, 0, 255), 2)
     exp_d = cv2.resize(colormap(cam.expected_depth, 0.0, MAX_DEPTH), (w, h), interpolation=cv2.INTER_NEAREST)
     ent = cv2.resize(colormap(cam.entropy, 0.0, MAX_ENTROPY), (w, h), interpolation=cv2.INTER_NEAREST)
     sep = np.full((h, SEPARATOR, 3), 255, np.uint8)
-    return np.concatenate([img, sep, exp_d, sep, ent], 1)
+    return np.concatenate([sep, exp_d, sep, ent], 1)
+
+
+def camera_panel(cam: CameraView, pred: Boxes, gt: Boxes | None, probe_uv: tuple[float, float] | None = None,
+                 strip: np.ndarray | None = None, base: np.ndarray | None = None) -> np.ndarray:
+    """``[H, 3 W + 2 sep, 3]`` uint8: image (GT blue, predictions by class, probe pixel as a ring), expected depth,
+    entropy. ``strip``: :func:`depth_strip` of ``cam`` and ``base``: the image with ``gt`` drawn, when the caller
+    keeps them (they depend on the sample only)."""
+    img = base if base is not None else (draw_boxes(cam.image, cam, gt, GT_BOX_COLOR) if gt is not None
+                                         else cam.image)
+    img = draw_boxes(img, cam, pred, None)
+    if probe_uv is not None:
+        cv2.circle(img, (int(round(probe_uv[0])), int(round(probe_uv[1]))), 5, (255, 0, 255), 2)
+    return np.concatenate([img, strip if strip is not None else depth_strip(cam)], 1)

@@ -93,18 +93,15 @@ def projected_box_segments(boxes_centers: np.ndarray, sizes: np.ndarray, yaw: np
     corners = box_corners(boxes_centers, sizes, yaw)  # [n, 8, 3]
     uv, z = project_to_image(corners, cam_to_ego, intrinsic)
     h, w = image_size
-    segs, owner = [], []
-    for i in range(len(corners)):
-        inside = (uv[i, :, 0] >= 0) & (uv[i, :, 0] < w) & (uv[i, :, 1] >= 0) & (uv[i, :, 1] < h) & (z[i] > min_depth)
-        if not inside.any():
-            continue
-        for a, b in BOX_EDGES:
-            if z[i, a] > min_depth and z[i, b] > min_depth:
-                segs.append([uv[i, a], uv[i, b]])
-                owner.append(i)
-    if not segs:
+    inside = ((uv[..., 0] >= 0) & (uv[..., 0] < w) & (uv[..., 1] >= 0) & (uv[..., 1] < h) & (z > min_depth)).any(1)
+    edges = np.asarray(BOX_EDGES, np.int64)  # [12, 2]
+    front = (z[:, edges[:, 0]] > min_depth) & (z[:, edges[:, 1]] > min_depth)  # [n, 12]
+    keep = front & inside[:, None]
+    box, edge = np.nonzero(keep)  # box-major, edges in BOX_EDGES order
+    if box.size == 0:
         return np.zeros((0, 2, 2), np.float32), np.zeros(0, np.int64)
-    return np.asarray(segs, np.float32), np.asarray(owner, np.int64)
+    segs = np.stack([uv[box, edges[edge, 0]], uv[box, edges[edge, 1]]], 1)
+    return segs.astype(np.float32), box.astype(np.int64)
 
 
 def cell_centers(grid: BEVGrid) -> tuple[np.ndarray, np.ndarray]:

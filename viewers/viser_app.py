@@ -24,7 +24,8 @@ import viser.uplot
 
 from beverse.config import CAMERA_NAMES, BEVGrid
 from viewers.backend import FrameRequest, SceneSummary, StudioBackend
-from viewers.camera_panels import camera_panel
+from viewers.camera_panels import camera_panel, depth_strip, draw_boxes
+from viewers.colors import GT_BOX_COLOR
 from viewers.frame import DepthProbe, StudioFrame
 from viewers.frame_builder import part_probe
 from viewers.geometry3d import pick_camera_pixel, ray_ground_point
@@ -103,6 +104,7 @@ class ClientView:
         self._quiet = 0  # > 0 while the view itself moves the grid sliders (revert / reset), under _grid_lock
         self._probe_key: tuple | None = None
         self._panel_keys: dict[str, tuple] = {}
+        self._panel_parts: dict[str, tuple] = {}  # camera -> (CameraView, show_gt, depth strip, image with GT)
         self._stats_key: tuple | None = None
         self._published: tuple | None = None
         self.sent_at = 0.0  # perf_counter when the last update was flushed to the browser
@@ -405,7 +407,13 @@ class ClientView:
                 continue
             if pred is None:
                 pred = f.pred_boxes.above(view.score_threshold)
-            self.c.camera_images[cam.name].image = camera_panel(cam, pred, f.gt_boxes if view.show_gt else None, uv)
+            gt = f.gt_boxes if view.show_gt else None
+            parts = self._panel_parts.get(cam.name)
+            if parts is None or parts[0] is not cam or parts[1] != view.show_gt:
+                base = draw_boxes(cam.image, cam, gt, GT_BOX_COLOR) if gt is not None else cam.image
+                parts = (cam, view.show_gt, depth_strip(cam), base)
+                self._panel_parts[cam.name] = parts
+            self.c.camera_images[cam.name].image = camera_panel(cam, pred, gt, uv, strip=parts[2], base=parts[3])
             self._panel_keys[cam.name] = key
             self.last_sent.append(f"panel/{cam.name}")
 
