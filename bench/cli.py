@@ -1,4 +1,4 @@
-"""``beverse bench {pool,future,e2e,viewer,load,studio}``: benchmarks (not tests; timings are reported, never asserted).
+"""``beverse bench {pool,future,e2e,viewer,load,studio,data,train}``: benchmarks (not tests; timings are reported, never asserted).
 
 ``--json`` prints exactly one JSON object; ``--quick`` runs tiny sizes with one repetition (smoke tests).
 """
@@ -10,6 +10,7 @@ import importlib
 import sys
 
 from bench import common
+from beverse import cli_args
 from bench.common import setup_threads
 
 BENCHES = {
@@ -18,6 +19,9 @@ BENCHES = {
     "e2e": ("bench.e2e", "per-stage times, GFLOPs, streaming and single-task re-decode"),
     "viewer": ("bench.viewer", "build and push one frame to viser and rerun"),
     "load": ("bench.load", "16 concurrent clients against one studio API server: req/s, p50/p99, errors, RSS"),
+    "data": ("bench.data", "open a dataroot's tables: index build / second open / plain reader / devkit, peak RSS "
+                           "per subprocess, and loader-worker RSS over 200 batches"),
+    "train": ("bench.train", "one training step (batch 2, real labels) in fp32 and bf16 autocast: bf16_step_speedup"),
     "studio": ("bench.studio", "a fixed sequence of user actions through the real studio pipeline: grid change, "
                                "sample step, display toggle and probe latencies"),
 }
@@ -29,9 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.add_argument("--json", action="store_true", help="print exactly one JSON object")
         p.add_argument("--quick", action="store_true", help="tiny sizes, 1 repetition (smoke test)")
-        p.add_argument("--reps", type=int, default=None, help="timed repetitions (default per benchmark)")
-        p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
-        p.add_argument("--save", default=None, metavar="PATH", help="also write the result object to PATH (JSON)")
+        p.add_argument("--reps", type=cli_args.positive_int, default=None,
+                       help="timed repetitions (default per benchmark)")
+        p.add_argument("--threads", type=cli_args.int_at_least(1, 1024), default=None,
+                       help="torch threads (default: torch's)")
+        p.add_argument("--save", type=cli_args.creatable_file, default=None, metavar="PATH",
+                       help="also write the result object to PATH (JSON)")
         importlib.import_module(module).add_arguments(p)
 
 

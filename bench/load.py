@@ -4,6 +4,8 @@
 seeded RNG) among: predict (``POST /api/samples/{t}/predict``, half of them with a per-request task grid), depth
 probes (random camera and pixel), BEV layer PNGs (random layer and horizon step) and server-wide grid changes
 (``PUT /api/grids``, including resets). The sample tokens are the first ``--samples`` keyframes of the dataset.
+A 503 with ``Retry-After`` (the server's bounded model queue shedding load) is counted apart, as ``shed_503``,
+and the client waits that long before its next request; it is neither an error nor among the 5xx.
 Reported: requests/s, p50/p90/p99 latency (overall and per kind), errors (transport errors, timeouts and any
 non-2xx status; the goal is zero) and the server's RSS over time with the stage cache's bytes against its limit
 (a longer ``--duration`` soak shows whether memory stays bounded).
@@ -31,6 +33,8 @@ from typing import Any
 
 import httpx
 
+from beverse import cli_args
+
 REPO = Path(__file__).resolve().parents[1]
 KINDS = ("predict", "depth", "bev_png", "grids")
 WEIGHTS = (0.35, 0.25, 0.3, 0.1)
@@ -46,6 +50,9 @@ class Tally:
     statuses: dict[int, int] = field(default_factory=dict)
     errors: dict[str, int] = field(default_factory=dict)
     error_examples: list[str] = field(default_factory=list)
+    shed: dict[str, int] = field(default_factory=dict)
+    """Deliberate 503s with Retry-After per kind (the server's queue bound), not errors: the client waits and
+    goes on."""
 
     def error(self, kind: str, what: str, detail: str) -> None:
         key = f"{kind}: {what}"
@@ -151,6 +158,9 @@ async def client_loop(client: httpx.AsyncClient, plan: Plan, rng: random.Random,
         tally.statuses[r.status_code] = tally.statuses.get(r.status_code, 0) + 1
         if 200 <= r.status_code < 300:
             tally.latencies[kind].append(dt)
+        elif r.status_code == 503 and r.headers.get("retry-after", "").isdigit():
+            tally.shed[kind] = tally.shed.get(kind, 0) + 1
+            await asyncio.sleep(min(float(r.headers["retry-after"]), max(0.0, deadline - time.monotonic())))
         else:
             tally.error(kind, f"HTTP {r.status_code}", f"{method} {url} -> {r.text}")
 
@@ -220,9 +230,11 @@ async def run_load(url: str, clients: int = 16, duration: float = 60.0, samples:
     cache_ok = all(m["cache_mib"] is None or m["cache_mib"] <= m["cache_limit_mib"] for m in memory)
     return {
         "bench": "load", "url": url, "clients": clients, "duration_s": duration, "wall_s": round(wall, 1),
-        "warmup_s": round(warmup_s, 1), "samples": plan.tokens, "grid_choices": len(plan.grid_choices), "requests": len(ok) + n_err, "ok": len(ok),
-        "errors": n_err, "server_errors_5xx": sum(n for s, n in tally.statuses.items() if s >= 500),
-        "requests_per_s": round((len(ok) + n_err) / wall, 2) if wall > 0 else None,
+        "warmup_s": round(warmup_s, 1), "samples": plan.tokens, "grid_choices": len(plan.grid_choices),
+        "requests": len(ok) + n_err + sum(tally.shed.values()), "ok": len(ok),
+        "errors": n_err, "shed_503": sum(tally.shed.values()), "shed_by_kind": dict(tally.shed),
+        "server_errors_5xx": sum(n for s, n in tally.statuses.items() if s >= 500) - sum(tally.shed.values()),
+        "requests_per_s": round((len(ok) + n_err + sum(tally.shed.values())) / wall, 2) if wall > 0 else None,
         "latency": _latency_summary(ok), "by_kind": {k: _latency_summary(v) for k, v in tally.latencies.items()},
         "statuses": {str(k): v for k, v in sorted(tally.statuses.items())}, "error_counts": tally.errors,
         "error_examples": tally.error_examples, "health_after": health,
@@ -240,8 +252,8 @@ def _free_port() -> int:
 
 
 def start_server(dataroot: Path, version: str, config: str, checkpoint: Path | None, cache_mb: int,
-                 threads: int | None, log: Path | None = None, timeout: float = 300.0) -> tuple[subprocess.Popen,
-                                                                                                 str]:
+                 threads: int | None, log: Path | None = None, timeout: float = 300.0,
+                 max_queue: int | None = None) -> tuple[subprocess.Popen, str]:
     port = _free_port()
     cmd = [sys.executable, "-m", "beverse", "serve", "--no-viser", "--no-rerun", "--host", "127.0.0.1",
            "--port", str(port), "--dataroot", str(dataroot), "--version", version, "--config", config,
@@ -250,6 +262,8 @@ def start_server(dataroot: Path, version: str, config: str, checkpoint: Path | N
         cmd += ["--checkpoint", str(checkpoint)]
     if threads:
         cmd += ["--threads", str(threads)]
+    if max_queue:
+        cmd += ["--max-queue", str(max_queue)]
     out = open(log, "w") if log else subprocess.DEVNULL
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=out, stderr=subprocess.STDOUT if log else subprocess.DEVNULL,
                             start_new_session=True)
@@ -283,21 +297,23 @@ def stop_server(proc: subprocess.Popen) -> int | None:
 # ---- CLI ----------------------------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--url", default=None, help="an already running server (default: start one here)")
-    p.add_argument("--server-pid", type=int, default=None, help="its process id, to read its RSS")
+    p.add_argument("--server-pid", type=cli_args.positive_int, default=None, help="its process id, to read its RSS")
     p.add_argument("--dataroot", type=Path, default=REPO / "sample_data")
     p.add_argument("--version", default="v1.0-mini")
     p.add_argument("--config", default="nano")
     p.add_argument("--checkpoint", type=Path, default=None)
-    p.add_argument("--cache-mb", type=int, default=1024, help="the server's stage cache budget")
-    p.add_argument("--clients", type=int, default=16)
-    p.add_argument("--duration", type=float, default=60.0, help="seconds of load (a soak: e.g. 600)")
-    p.add_argument("--samples", type=int, default=4, help="distinct keyframes requested (more: cache churn)")
-    p.add_argument("--grid-choices", type=int, default=None,
+    p.add_argument("--cache-mb", type=cli_args.megabytes, default=1024, help="the server's stage cache budget")
+    p.add_argument("--clients", type=cli_args.int_at_least(1, 1000), default=16)
+    p.add_argument("--duration", type=cli_args.positive_float, default=60.0, help="seconds of load (a soak: e.g. 600)")
+    p.add_argument("--samples", type=cli_args.positive_int, default=4, help="distinct keyframes requested (more: cache churn)")
+    p.add_argument("--grid-choices", type=cli_args.positive_int, default=None,
                    help="alternative task grids used by requests and grid changes (default: all 6)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=cli_args.non_negative_int, default=0)
     p.add_argument("--no-warmup", action="store_true", help="start the clock before every sample was predicted")
-    p.add_argument("--rss-every", type=float, default=5.0, help="seconds between memory samples")
+    p.add_argument("--rss-every", type=cli_args.positive_float, default=5.0, help="seconds between memory samples")
     p.add_argument("--server-log", type=Path, default=None, help="write the started server's output here")
+    p.add_argument("--max-queue", type=cli_args.positive_int, default=None,
+                   help="the started server's --max-queue (default: the server's)")
 
 
 def render(res: dict[str, Any]) -> str:
@@ -307,7 +323,8 @@ def render(res: dict[str, Any]) -> str:
     lines = [f"load: {res['clients']} clients x {res['wall_s']} s against {res['url']} "
              f"(samples {len(res['samples'])}, warm-up {res['warmup_s']} s)",
              f"  {res['requests']} requests, {res['requests_per_s']} req/s, errors {res['errors']}, "
-             f"5xx {res['server_errors_5xx']}, p50 {lat['p50_ms']} ms, p99 {lat['p99_ms']} ms",
+             f"5xx {res['server_errors_5xx']} (+ {res['shed_503']} deliberate 503 with Retry-After), "
+             f"p50 {lat['p50_ms']} ms, p99 {lat['p99_ms']} ms",
              f"  server RSS MiB first / peak / last: {res['rss_mib']['first']} / {res['rss_mib']['peak']} / "
              f"{res['rss_mib']['last']}; cache within its limit: {res['cache_within_limit']}", ""]
     rows = [[k, v["n"], v["p50_ms"], v["p90_ms"], v["p99_ms"], v["max_ms"]] for k, v in res["by_kind"].items()]
@@ -324,7 +341,7 @@ def main(args: argparse.Namespace) -> int:
     proc, url, pid = None, args.url, args.server_pid
     if url is None:
         proc, url = start_server(args.dataroot, args.version, args.config, args.checkpoint, args.cache_mb,
-                                 getattr(args, "threads", None), args.server_log)
+                                 getattr(args, "threads", None), args.server_log, max_queue=args.max_queue)
         pid = proc.pid
     from beverse.config import get_config
 
@@ -346,7 +363,8 @@ if __name__ == "__main__":
     add_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print exactly one JSON object")
     parser.add_argument("--quick", action="store_true", help="5 s of load (smoke test)")
-    parser.add_argument("--threads", type=int, default=None, help="the started server's torch threads")
+    parser.add_argument("--threads", type=cli_args.int_at_least(1, 1024), default=None,
+                        help="the started server's torch threads")
     parser.add_argument("--save", default=None, metavar="PATH", help="also write the result object to PATH")
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     raise SystemExit(main(parser.parse_args()))

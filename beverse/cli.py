@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("beverse.export", "write a training checkpoint's weights as a small (fp16) file"),
     "serve": ("app.cli", "run BEVerse Studio (FastAPI + viser + rerun)"),
     "record": ("viewers.record_cli", "write a rerun .rrd recording of a scene"),
+    "export-video": ("viewers.video", "write an MP4 of a scene for stakeholders (cameras, top-down, BEV, legend)"),
     "bench": ("bench.cli", "run a benchmark"),
 }
 
@@ -41,7 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(COMMANDS[name][0])
     parser = argparse.ArgumentParser(prog=f"beverse {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
-    args = parser.parse_args(rest)
+    try:
+        args = parser.parse_args(rest)  # a bad value: one "error: argument --flag: ..." line (beverse.cli_args)
+    except SystemExit as exc:  # argparse exits 2 on errors, 0 after --help
+        return exc.code if isinstance(exc.code, int) else 2
     return int(module.main(args) or 0)
 
 

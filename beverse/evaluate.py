@@ -33,7 +33,8 @@ import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset, Subset
 from tqdm import tqdm
 
-from beverse.config import BEVerseConfig, get_config
+from beverse import cli_args
+from beverse.config import PRESETS, BEVerseConfig, get_config
 from beverse.loading import add_runtime_arguments, load_model
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -64,17 +65,19 @@ META, SEMANTIC_INDICES, HAS_INVALID_FRAME = "meta", "semantic_indices", "has_inv
 # Command line
 # ---------------------------------------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, help="preset name (beverse.config.PRESETS)")
+    parser.add_argument("--config", required=True, type=cli_args.choice_of(*PRESETS),
+                        help="preset name (beverse.config.PRESETS)")
     parser.add_argument("--checkpoint", default=None,
                         help=f"model weights (default for {DEMO_CONFIG!r}: {DEMO_CHECKPOINT})")
     parser.add_argument("--dataroot", required=True, help="nuScenes-schema dataroot")
     parser.add_argument("--version", default=None, help="table folder (default: the only v1.0-* in the dataroot)")
     parser.add_argument("--split", default=None, help="scene split (default: all scenes)")
-    parser.add_argument("--out", required=True, help="output folder (results_nusc.json, metrics.json)")
-    parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N samples")
-    parser.add_argument("--batch-size", type=int, default=1)
-    parser.add_argument("--workers", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--out", required=True, type=cli_args.creatable_dir,
+                        help="output folder (results_nusc.json, metrics.json)")
+    parser.add_argument("--limit", type=cli_args.positive_int, default=None, help="evaluate only the first N samples")
+    parser.add_argument("--batch-size", type=cli_args.positive_int, default=1)
+    parser.add_argument("--workers", type=cli_args.non_negative_int, default=0)
+    parser.add_argument("--threads", type=cli_args.int_at_least(1, 1024), default=None, help="torch CPU threads")
     add_runtime_arguments(parser)
 
 

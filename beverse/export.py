@@ -8,14 +8,18 @@ from __future__ import annotations
 
 import argparse
 
+from beverse import cli_args
+from beverse.config import PRESETS
 from beverse.checkpoint import export_weights
 from beverse.loading import load_model
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="checkpoint written by `beverse train`")
-    parser.add_argument("--out", required=True, help="file to write (atomically)")
-    parser.add_argument("--config", required=True, help="preset the weights belong to (checked by a strict load)")
+    parser.add_argument("--checkpoint", required=True, type=cli_args.existing_file,
+                        help="checkpoint written by `beverse train`")
+    parser.add_argument("--out", required=True, type=cli_args.creatable_file, help="file to write (atomically)")
+    parser.add_argument("--config", required=True, type=cli_args.choice_of(*PRESETS),
+                        help="preset the weights belong to (checked by a strict load)")
     parser.add_argument("--note", default="", help="free text stored in the file's meta")
     parser.add_argument("--fp32", action="store_true", help="keep float32 storage")
 

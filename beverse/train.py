@@ -36,9 +36,10 @@ import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from tqdm import tqdm
 
+from beverse import cli_args
 from beverse.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from beverse.loading import Precision, add_runtime_arguments, load_model, resolve_device, resolve_precision
-from beverse.config import CLASS_NAMES, BEVerseConfig, ResNetConfig, SwinConfig, get_config
+from beverse.config import CLASS_NAMES, PRESETS, BEVerseConfig, ResNetConfig, SwinConfig, get_config
 from beverse.losses import (TASK_DET, TASK_MAP, TASK_MOTION, depth_loss, det_loss, det_targets, map_loss,
                             motion_loss, scale_task_losses)
 from beverse.model.beverse import BEVerse
@@ -96,32 +97,37 @@ def apply_prior_init(model: BEVerse) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, help="preset name (beverse.config.PRESETS)")
+    parser.add_argument("--config", required=True, type=cli_args.choice_of(*PRESETS),
+                        help="preset name (beverse.config.PRESETS)")
     parser.add_argument("--dataroot", required=True, help="nuScenes-schema dataroot")
     parser.add_argument("--version", default=None, help="table folder, e.g. v1.0-mini (default: the only v1.0-*)")
     parser.add_argument("--split", default=DEFAULT_SPLIT,
                         help=f"scene split to train on ('{ALL_SCENES}' = every scene of the dataroot; v1.0-mini "
                              f"without a {DEFAULT_SPLIT!r} split: {MINI_TRAIN_SPLIT})")
-    parser.add_argument("--out", required=True, help="output folder (checkpoints, log.jsonl, config.json)")
-    parser.add_argument("--epochs", type=int, default=EPOCHS)
-    parser.add_argument("--max-iters", type=int, default=None,
+    parser.add_argument("--out", required=True, type=cli_args.creatable_dir,
+                        help="output folder (checkpoints, log.jsonl, config.json)")
+    parser.add_argument("--epochs", type=cli_args.positive_int, default=EPOCHS)
+    parser.add_argument("--max-iters", type=cli_args.positive_int, default=None,
                         help="total iterations (overrides --epochs; the schedule spans this many)")
-    parser.add_argument("--batch-size", type=int, default=None, help="samples per process (default: the paper's)")
-    parser.add_argument("--lr", type=float, default=BASE_LR, help="base learning rate")
-    parser.add_argument("--workers", type=int, default=0, help="data loader worker processes")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--resume", default=None, help="checkpoint written by this command to continue from")
-    parser.add_argument("--swin-imagenet", default=None,
+    parser.add_argument("--batch-size", type=cli_args.positive_int, default=None,
+                        help="samples per process (default: the paper's)")
+    parser.add_argument("--lr", type=cli_args.positive_float, default=BASE_LR, help="base learning rate")
+    parser.add_argument("--workers", type=cli_args.non_negative_int, default=0, help="data loader worker processes")
+    parser.add_argument("--seed", type=cli_args.non_negative_int, default=0)
+    parser.add_argument("--resume", type=cli_args.existing_file, default=None,
+                        help="checkpoint written by this command to continue from")
+    parser.add_argument("--swin-imagenet", type=cli_args.existing_file, default=None,
                         help="ImageNet backbone weights (official Swin release, or torchvision ResNet), non-strict")
     parser.add_argument("--cbgs", action="store_true", help="CBGS class-balanced resampling of the train set")
-    parser.add_argument("--log-every", type=int, default=10, help="iterations per log line")
-    parser.add_argument("--save-every", type=int, default=0,
+    parser.add_argument("--log-every", type=cli_args.positive_int, default=10, help="iterations per log line")
+    parser.add_argument("--save-every", type=cli_args.non_negative_int, default=0,
                         help="also write OUT/latest.pth every N iterations (0: only at epoch ends and the end)")
     parser.add_argument("--official-init", action="store_true",
                         help="keep the official effective init (docs/QUIRKS.md #20: the -2.19 heatmap / centerness priors are "
                              "never applied upstream); by default they are applied when training from scratch")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
-    parser.add_argument("--depth-weight", type=float, default=0.0,
+    parser.add_argument("--threads", type=cli_args.int_at_least(1, 1024), default=None,
+                        help="torch CPU threads per process")
+    parser.add_argument("--depth-weight", type=cli_args.non_negative_float, default=0.0,
                         help="auxiliary depth loss weight (not in the paper; BEVDepth-style cross-entropy of the "
                              "present frame's depth distributions against the dataroot's depth/ images; 0 = off)")
     parser.add_argument("--no-past-grad", action="store_true",

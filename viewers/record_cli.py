@@ -21,14 +21,20 @@ DEFAULT_CHECKPOINT = Path("sample_data/checkpoints/nano.pth")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataroot", type=Path, default=DEFAULT_DATAROOT)
     parser.add_argument("--version", default=DEFAULT_VERSION)
-    parser.add_argument("--config", default="nano", help="model preset")
+    from beverse import cli_args
+    from beverse.config import PRESETS
+
+    parser.add_argument("--config", default="nano", type=cli_args.choice_of(*PRESETS), help="model preset")
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help=f"weights (default: {DEFAULT_CHECKPOINT} if it exists, else random weights)")
     parser.add_argument("--scene", default=None, help="scene name or token (default: the first scene)")
     parser.add_argument("--samples", default=":", help="keyframe index range A:B in the scene (Python slice)")
-    parser.add_argument("--score-threshold", type=float, default=0.3, help="minimum score of logged boxes")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: up to 2)")
-    parser.add_argument("--out", type=Path, required=True, help="the .rrd file to write")
+    parser.add_argument("--score-threshold", type=cli_args.float_in(0.0, 1.0), default=0.3,
+                        help="minimum score of logged boxes (0..1)")
+    parser.add_argument("--threads", type=cli_args.int_at_least(1, 1024), default=None,
+                        help="torch CPU threads (default: up to 2)")
+    parser.add_argument("--out", type=cli_args.file_with_suffix(".rrd"), required=True,
+                        help="the .rrd file to write")
     from beverse.loading import add_runtime_arguments
 
     add_runtime_arguments(parser, default_precision="fp32")

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from beverse import cli_args
 from beverse.synth.replicate import ReplicateOptions, replicate_dataroot
 from beverse.synth.writer import GenerateOptions, OutputExistsError, generate_dataset
 
@@ -37,17 +38,23 @@ def parse_image_size(text: str) -> tuple[int, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, required=True, help="dataroot to write (created if missing)")
-    parser.add_argument("--scenes", type=int, default=4, help="number of scenes (default 4)")
-    parser.add_argument("--samples-per-scene", type=int, default=40, help="keyframes per scene at 2 Hz (default 40)")
-    parser.add_argument("--seed", type=int, default=0, help="world and traffic seed (default 0)")
+    parser.add_argument("--out", type=cli_args.creatable_dir, required=True,
+                        help="dataroot to write (created if missing)")
+    parser.add_argument("--scenes", type=cli_args.int_at_least(1, 100_000), default=4,
+                        help="number of scenes (default 4)")
+    parser.add_argument("--samples-per-scene", type=cli_args.int_at_least(1, 100_000), default=40,
+                        help="keyframes per scene at 2 Hz (default 40)")
+    parser.add_argument("--seed", type=cli_args.non_negative_int, default=0, help="world and traffic seed (default 0)")
     parser.add_argument("--version", default=None,
                         help="table directory name (default v1.0-mini; v1.0-trainval with --replicate-from)")
     parser.add_argument("--image-size", type=parse_image_size, default=(704, 396),
                         help="stored image size WxH (default 704x396 = 0.44 x 1600x900)")
-    parser.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality (default 85)")
-    parser.add_argument("--lidar-beams", type=int, default=32, help="LiDAR beams (default 32)")
-    parser.add_argument("--lidar-azimuths", type=int, default=360, help="LiDAR azimuth steps per sweep (default 360)")
+    parser.add_argument("--jpeg-quality", type=cli_args.int_at_least(1, 100), default=85,
+                        help="JPEG quality (default 85)")
+    parser.add_argument("--lidar-beams", type=cli_args.int_at_least(1, 1024), default=32,
+                        help="LiDAR beams (default 32)")
+    parser.add_argument("--lidar-azimuths", type=cli_args.int_at_least(1, 36_000), default=360,
+                        help="LiDAR azimuth steps per sweep (default 360)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing synthetic dataset of this version in --out")
     parser.add_argument("--replicate-from", type=Path, default=None, metavar="DIR",
