@@ -691,3 +691,29 @@ def test_missing_image_and_map_name_the_file(tmp_path):
     path.write_text(json.dumps(data))
     with pytest.raises(DataError, match="outdated map"):
         MapExpansion(path)
+
+
+def test_map_vectors_through_the_spatial_index_equal_clipping_every_record(tmp_path):
+    """A 3 x 3 tiling of a generated map: the STRtree path gives exactly the vectors of clipping every record."""
+    from beverse.synth.maps import map_expansion, tile_expansion
+    from beverse.synth.world import build_world
+
+    world = build_world(3)
+    tiled = tile_expansion(map_expansion(world), 3, 3)
+    assert len(tiled["node"]) == 9 * len(map_expansion(world)["node"])
+    path = tmp_path / f"{LOCATION}.json"
+    path.write_text(json.dumps(tiled))
+    m = MapExpansion(path)
+    rng = np.random.default_rng(0)
+    w, h = tiled["canvas_edge"]
+    poses = [(rng.uniform(0.0, w), rng.uniform(0.0, h), rng.uniform(-math.pi, math.pi)) for _ in range(25)]
+    poses += [(w / 3, h / 3, 0.3), (2 * w / 3, h / 2, -2.0)]  # on tile borders
+    n_vectors = 0
+    for x, y, yaw in poses:
+        fast = extract_map_vectors(m, np.array([x, y]), yaw)
+        ref = extract_map_vectors(m, np.array([x, y]), yaw, spatial_index=False)
+        assert [v.label for v in fast] == [v.label for v in ref]
+        for a, b in zip(fast, ref):
+            np.testing.assert_array_equal(a.points, b.points)
+        n_vectors += len(fast)
+    assert n_vectors > 100  # the poses see dividers, crossings and boundaries, not empty patches

@@ -17,17 +17,23 @@ Extraction, for one ego pose (everything returned in the ego-aligned local frame
   multi-lines line-merged;
 * every LineString (parts of multi-lines separately) is resampled at 1 m arc length, distances 0, 1, 2, ... <
   length: the end point is dropped [docs/QUIRKS.md #16]; z = 0 is appended.
+
+Real-size maps: the geometries of a layer are built once per location (:meth:`MapExpansion.layer_geometries`) with
+a Shapely ``STRtree`` over them; a sample clips only the records whose bounding box meets its patch, taken in record
+order, so the vectors are identical to clipping every record (``spatial_index=False``) and a sample costs about the
+same on any map size.
 """
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import shapely
-from shapely import affinity, ops
+from shapely import STRtree, affinity, ops
 from shapely.geometry import (GeometryCollection, LinearRing, LineString, MultiLineString, MultiPolygon, Polygon,
                               box)
 from shapely.geometry.base import BaseGeometry
@@ -93,6 +99,17 @@ class MapExpansion:
             raise DataError(f"corrupt map file {self.path}: bad node/line/polygon record ({exc})") from exc
         self.layers: dict[str, list[dict[str, Any]]] = {k: data[k] for k in REQUIRED_MAP_KEYS
                                                         if isinstance(data[k], list)}
+        self._geoms: dict[tuple[str, str], LayerGeometries] = {}
+        self._geoms_lock = threading.Lock()
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_geoms"], state["_geoms_lock"] = {}, None  # rebuilt where needed (a lock does not pickle)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._geoms_lock = threading.Lock()
 
     def _coords(self, tokens: list[str]) -> list[tuple[float, float]]:
         try:
@@ -123,6 +140,56 @@ class MapExpansion:
 
     def layer(self, name: str) -> list[dict[str, Any]]:
         return self.layers.get(name, [])
+
+    def layer_geometries(self, kind: str, layer: str) -> "LayerGeometries":
+        """The layer's geometries, built once (``kind``: ``line``, ``polygon`` or ``ped_edges``)."""
+        key = (kind, layer)
+        if key not in self._geoms:
+            with self._geoms_lock:
+                if key not in self._geoms:
+                    self._geoms[key] = LayerGeometries.build(self, kind, layer)
+        return self._geoms[key]
+
+
+@dataclass(frozen=True)
+class LayerGeometries:
+    """The usable geometries of one map layer in record order (global frame), with an STRtree over them.
+
+    ``line``: each record's line (empty ones dropped); ``polygon``: each record's polygon (empty or invalid ones
+    dropped); ``ped_edges``: the two longest edges (squared length, stable order) of each ped-crossing exterior.
+    """
+
+    geoms: tuple[BaseGeometry, ...]
+    tree: STRtree
+
+    @classmethod
+    def build(cls, m: "MapExpansion", kind: str, layer: str) -> "LayerGeometries":
+        geoms: list[BaseGeometry] = []
+        for rec in m.layer(layer):
+            if kind == "line":
+                line = m.extract_line(rec["line_token"])
+                if not line.is_empty:
+                    geoms.append(line)
+            elif kind == "polygon":
+                poly = m.extract_polygon(rec["polygon_token"])
+                if not (poly.is_empty or not poly.is_valid):
+                    geoms.append(poly)
+            elif kind == "ped_edges":
+                poly = m.extract_polygon(rec["polygon_token"])
+                if poly.is_empty:
+                    continue
+                xy = np.asarray(poly.exterior.coords)[:, :2]  # closed ring: last == first
+                sq = np.square(xy[1:] - xy[:-1]).sum(1)
+                geoms.extend(LineString(xy[i:i + 2]) for i in np.argsort(sq, kind="stable")[-2:])
+            else:
+                raise ValueError(f"unknown geometry kind {kind!r}")
+        return cls(tuple(geoms), STRtree(geoms))
+
+    def candidates(self, patch: Polygon, spatial_index: bool = True) -> list[BaseGeometry]:
+        """Geometries whose bounding box meets ``patch`` (all of them without the index), in record order."""
+        if not spatial_index:
+            return list(self.geoms)
+        return [self.geoms[i] for i in sorted(self.tree.query(patch).tolist())]
 
 
 class MapStore:
@@ -193,45 +260,36 @@ def sample_line(line: LineString, step: float = SAMPLE_STEP) -> np.ndarray:
 # Layers (devkit explorer semantics)
 # ----------------------------------------------------------------------------------------------------------------
 
-def _layer_lines(m: MapExpansion, layer: str, patch_box, patch_angle: float) -> list[BaseGeometry]:
+def _layer_lines(m: MapExpansion, layer: str, patch_box, patch_angle: float,
+                 spatial_index: bool = True) -> list[BaseGeometry]:
     patch = patch_polygon(patch_box, patch_angle)
     out: list[BaseGeometry] = []
-    for rec in m.layer(layer):
-        line = m.extract_line(rec["line_token"])
-        if line.is_empty:
-            continue
+    for line in m.layer_geometries("line", layer).candidates(patch, spatial_index):
         clipped = line.intersection(patch)
         if not clipped.is_empty:
             out.append(_to_local(clipped, patch_box, patch_angle))
     return out
 
 
-def _layer_polygons(m: MapExpansion, layer: str, patch_box, patch_angle: float) -> list[Polygon]:
+def _layer_polygons(m: MapExpansion, layer: str, patch_box, patch_angle: float,
+                    spatial_index: bool = True) -> list[Polygon]:
     patch = patch_polygon(patch_box, patch_angle)
     out: list[Polygon] = []
-    for rec in m.layer(layer):
-        poly = m.extract_polygon(rec["polygon_token"])
-        if poly.is_empty or not poly.is_valid:
-            continue
+    for poly in m.layer_geometries("polygon", layer).candidates(patch, spatial_index):
         clipped = poly.intersection(patch)
         if not clipped.is_empty:
             out.extend(_polygon_parts(_to_local(clipped, patch_box, patch_angle)))
     return out
 
 
-def _ped_crossing_edges(m: MapExpansion, patch_box, patch_angle: float) -> list[BaseGeometry]:
+def _ped_crossing_edges(m: MapExpansion, patch_box, patch_angle: float,
+                        spatial_index: bool = True) -> list[BaseGeometry]:
     patch = patch_polygon(patch_box, patch_angle)
     out: list[BaseGeometry] = []
-    for rec in m.layer("ped_crossing"):
-        poly = m.extract_polygon(rec["polygon_token"])
-        if poly.is_empty:
-            continue
-        xy = np.asarray(poly.exterior.coords)[:, :2]  # closed ring: last == first
-        sq = np.square(xy[1:] - xy[:-1]).sum(1)
-        for i in np.argsort(sq, kind="stable")[-2:]:
-            edge = LineString(xy[i:i + 2]).intersection(patch)
-            if not edge.is_empty:
-                out.append(_to_local(edge, patch_box, patch_angle))
+    for edge in m.layer_geometries("ped_edges", "ped_crossing").candidates(patch, spatial_index):
+        clipped = edge.intersection(patch)
+        if not clipped.is_empty:
+            out.append(_to_local(clipped, patch_box, patch_angle))
     return out
 
 
@@ -257,7 +315,8 @@ def _boundary_contours(roads: list[Polygon], lanes: list[Polygon],
 
 
 def extract_map_vectors(m: MapExpansion, ego_translation: np.ndarray, ego_yaw: float,
-                        patch_size: tuple[float, float] = (102.4, 102.4)) -> list[MapVector]:
+                        patch_size: tuple[float, float] = (102.4, 102.4),
+                        spatial_index: bool = True) -> list[MapVector]:
     """Map vectors around an ego pose (docs/PAPER_TO_CODE.md §7.5), in the ego-aligned local frame.
 
     Args:
@@ -265,6 +324,8 @@ def extract_map_vectors(m: MapExpansion, ego_translation: np.ndarray, ego_yaw: f
         ego_translation: ego position [>= 2] in the global (map) frame, metres.
         ego_yaw: ego heading in radians (devkit ``quaternion_yaw`` of the ego pose).
         patch_size: (extent along y, extent along x) of the query patch, metres.
+        spatial_index: clip only the records the layer's STRtree finds near the patch (same vectors; False clips
+            every record, the reference the tests compare with).
 
     Returns the vectors in BEVerse's order: dividers (road then lane), ped-crossing edges, boundaries; each with
     ``points`` [n, 3] (n may be 0 or 1 for short pieces; the rasterizer drops those).
@@ -273,10 +334,10 @@ def extract_map_vectors(m: MapExpansion, ego_translation: np.ndarray, ego_yaw: f
     angle = math.degrees(ego_yaw)
     groups: list[tuple[int, list[BaseGeometry]]] = []
     for layer in DIVIDER_LAYERS:
-        groups.append((MAP_LABELS["divider"], _layer_lines(m, layer, patch_box, angle)))
-    groups.append((MAP_LABELS["ped_crossing"], _ped_crossing_edges(m, patch_box, angle)))
-    roads = _layer_polygons(m, BOUNDARY_LAYERS[0], patch_box, angle)
-    lanes = _layer_polygons(m, BOUNDARY_LAYERS[1], patch_box, angle)
+        groups.append((MAP_LABELS["divider"], _layer_lines(m, layer, patch_box, angle, spatial_index)))
+    groups.append((MAP_LABELS["ped_crossing"], _ped_crossing_edges(m, patch_box, angle, spatial_index)))
+    roads = _layer_polygons(m, BOUNDARY_LAYERS[0], patch_box, angle, spatial_index)
+    lanes = _layer_polygons(m, BOUNDARY_LAYERS[1], patch_box, angle, spatial_index)
     groups.append((MAP_LABELS["boundary"], _boundary_contours(roads, lanes, patch_size)))
     vectors: list[MapVector] = []
     for label, geoms in groups:

@@ -5,7 +5,10 @@ test line nodes only).
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import re
 
 import cv2
 import numpy as np
@@ -14,7 +17,7 @@ from beverse.synth.schema import MAP_LIST_LAYERS, round_list, token
 from beverse.synth.world import LANE_WIDTH, World
 
 
-__all__ = ["map_expansion", "stub_expansion", "drivable_mask"]
+__all__ = ["map_expansion", "stub_expansion", "drivable_mask", "tile_expansion"]
 
 # ----------------------------------------------------------------------------------------------------------------
 # map expansion
@@ -155,3 +158,37 @@ def drivable_mask(world: World, res: float = 0.1) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------------------------
 # dataset
+
+
+_TOKEN = re.compile(r'"([0-9a-f]{32})"')
+
+
+def tile_expansion(data: dict, nx: int, ny: int) -> dict:
+    """An ``nx`` x ``ny`` tiling of a map expansion (for real-size map benchmarks and tests).
+
+    Tile (i, j) is the map shifted by (i, j) x ``canvas_edge`` metres, every 32-hex token in it replaced by
+    ``md5("<i>,<j>:<token>")`` (so references stay consistent within a tile); the canvas grows accordingly.
+    """
+    if nx < 1 or ny < 1:
+        raise ValueError("need nx, ny >= 1")
+    w, h = (float(v) for v in data["canvas_edge"])
+    text = json.dumps({k: v for k, v in data.items() if k not in ("version", "canvas_edge")})
+    out: dict = {"version": data["version"], "canvas_edge": [w * nx, h * ny]}
+    for i in range(nx):
+        for j in range(ny):
+            tag = f"{i},{j}:"
+            tile = json.loads(_TOKEN.sub(lambda mt: '"' + hashlib.md5((tag + mt.group(1)).encode()).hexdigest() + '"',
+                                         text))
+            for n in tile["node"]:
+                n["x"], n["y"] = n["x"] + i * w, n["y"] + j * h
+            for arcs in tile["arcline_path_3"].values():
+                for arc in arcs:
+                    for key in ("start_pose", "end_pose"):
+                        arc[key] = [arc[key][0] + i * w, arc[key][1] + j * h, *arc[key][2:]]
+            for key, value in tile.items():
+                if isinstance(value, list):
+                    out.setdefault(key, []).extend(value)
+                else:
+                    out.setdefault(key, {}).update(value)
+    return out
+
