@@ -43,7 +43,7 @@ def write_recording(frames: Iterable[StudioFrame], path: str | os.PathLike, scor
     rec = rr.RecordingStream(APPLICATION_ID)
     memory = rec.memory_recording()
     try:
-        rec.send_blueprint(blueprint(), make_active=False, make_default=True)
+        rec.send_blueprint(blueprint(), make_active=True, make_default=True)  # opens with the studio layout
         log_static(rec)
         for frame in frames:
             log_frame(rec, frame, score_threshold)
