@@ -63,6 +63,34 @@ def test_record_cli(dataroot, checkpoint, tmp_path):
     check_content(out, 2, gt_per_frame=None)
 
 
+def test_record_cli_streams_each_keyframe_once(dataroot, checkpoint, tmp_path, monkeypatch):
+    """``beverse record`` over a 3-keyframe scene encodes 3 x 6 images (a forward per keyframe: 3 x 18), counted at
+    the model's image-view encoder; ``--device cpu`` goes through ``load_model``."""
+    import beverse.loading
+
+    images, devices = [], []
+    real = beverse.loading.load_model
+
+    def counting_load(*args, **kwargs):
+        loaded = real(*args, **kwargs)
+        devices.append(str(loaded.device))
+        encode = loaded.model.image_view_encoder
+
+        def counted(imgs):
+            images.append(imgs.shape[0] * imgs.shape[1] if imgs.dim() == 5 else imgs.shape[0])
+            return encode(imgs)
+        loaded.model.image_view_encoder = counted
+        return loaded
+
+    monkeypatch.setattr(beverse.loading, "load_model", counting_load)
+    out = tmp_path / "all.rrd"
+    rc = beverse_main(["record", "--dataroot", str(dataroot), "--checkpoint", str(checkpoint), "--samples", "0:3",
+                       "--device", "cpu", "--out", str(out)])
+    assert rc == 0 and devices == ["cpu"]
+    assert sum(images) == 3 * 6 and len(images) == 3
+    check_content(out, 3, gt_per_frame=None)
+
+
 def test_record_cli_bad_inputs(dataroot, tmp_path, capsys):
     out = str(tmp_path / "x.rrd")
     assert beverse_main(["record", "--dataroot", str(dataroot), "--scene", "nope", "--out", out]) == 2
@@ -70,6 +98,8 @@ def test_record_cli_bad_inputs(dataroot, tmp_path, capsys):
     assert beverse_main(["record", "--dataroot", str(dataroot), "--samples", "5:9", "--out", out]) == 2
     assert "selects no keyframe" in capsys.readouterr().err
     assert beverse_main(["record", "--dataroot", str(dataroot), "--out", str(tmp_path / "x.txt")]) == 2
+    assert beverse_main(["record", "--dataroot", str(dataroot), "--device", "tpu", "--out", out]) == 2
+    assert "invalid device" in capsys.readouterr().err
     assert not os.path.exists(out)
 
 
