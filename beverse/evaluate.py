@@ -34,14 +34,24 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from tqdm import tqdm
 
 from beverse import cli_args
+from beverse.batch import (HAS_INVALID_FRAME, META, MOTION_INSTANCE, MOTION_SEGMENTATION, SEMANTIC_INDICES, collate,
+                           to_device)
 from beverse.config import PRESETS, BEVerseConfig, get_config
+from beverse.data.dataset import BEVerseDataset
+from beverse.data.motion_labels import aligned_motion_labels
+from beverse.data.versions import resolve_version
 from beverse.loading import add_runtime_arguments, load_model
+from beverse.metrics.detection import evaluate_nuscenes_detection, write_submission
+from beverse.metrics.map_iou import MapIoU
+from beverse.metrics.motion import MotionMetrics
+from beverse.postprocess.detection import decode_detections, ego_to_lidar, to_nuscenes_results
+from beverse.postprocess.motion import motion_postprocess
+from beverse.postprocess.semantic_map import semantic_indices
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_CHECKPOINT = REPO_ROOT / "sample_data" / "checkpoints" / "nano.pth"
 """Default ``--checkpoint`` of the ``nano`` preset."""
 DEMO_CONFIG = "nano"
-VERSION_PREFIX = "v1.0-"
 
 RESULTS_FILE = "results_nusc.json"
 METRICS_FILE = "metrics.json"
@@ -57,8 +67,6 @@ MOTION_KEYS: tuple[str, ...] = ("iou_short", "iou_long", "vpq_short", "vpq_long"
 _TP_ERRORS: dict[str, str] = {"mATE": "trans_err", "mASE": "scale_err", "mAOE": "orient_err", "mAVE": "vel_err",
                               "mAAE": "attr_err"}
 
-# batch keys (beverse.data.dataset.collate)
-META, SEMANTIC_INDICES, HAS_INVALID_FRAME = "meta", "semantic_indices", "has_invalid_frame"
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -79,20 +87,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=cli_args.non_negative_int, default=0)
     parser.add_argument("--threads", type=cli_args.int_at_least(1, 1024), default=None, help="torch CPU threads")
     add_runtime_arguments(parser)
-
-
-def resolve_version(dataroot: str | Path, version: str | None = None) -> str:
-    """``version`` if given, else the single ``v1.0-*`` folder of ``dataroot`` (error when none or several)."""
-    if version:
-        return version
-    root = Path(dataroot)
-    if not root.is_dir():
-        raise FileNotFoundError(f"dataroot not found: {root}")
-    found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith(VERSION_PREFIX))
-    if len(found) != 1:
-        what = "no" if not found else f"{len(found)} ({', '.join(found)})"
-        raise ValueError(f"{root} has {what} {VERSION_PREFIX}* table folders; pass --version")
-    return found[0]
 
 
 def default_checkpoint(config_name: str) -> Path:
@@ -123,16 +117,11 @@ class EvalAccumulator:
     map_samples: int = 0
 
     def __post_init__(self) -> None:
-        from beverse.metrics.map_iou import MapIoU
-        from beverse.metrics.motion import MotionMetrics
-
         head = self.cfg.head
         self.map_iou = MapIoU(head.map.num_classes) if head.map is not None else None
         self.motion = MotionMetrics(head.motion.grid) if head.motion is not None else None
 
     def add_detections(self, preds: Sequence[Mapping[str, torch.Tensor]], metas: Sequence[Mapping[str, Any]]) -> None:
-        from beverse.postprocess.detection import decode_detections, ego_to_lidar, to_nuscenes_results
-
         for det, meta in zip(decode_detections(preds, self.cfg.head.det), metas):
             l2e = _lidar2ego_matrix(meta)
             boxes = ego_to_lidar(det.boxes.cpu(), torch.from_numpy(l2e[:3, :3]).float(),
@@ -142,16 +131,11 @@ class EvalAccumulator:
                 np.asarray(meta["ego2global"], dtype=np.float64))
 
     def add_map(self, logits: torch.Tensor, gt: torch.Tensor) -> None:
-        from beverse.postprocess.semantic_map import semantic_indices
-
         assert self.map_iou is not None
         self.map_iou.update(semantic_indices(logits).cpu(), gt.cpu())
         self.map_samples += gt.shape[0]
 
     def add_motion(self, preds: Mapping[str, torch.Tensor], batch: Mapping[str, Any]) -> None:
-        from beverse.postprocess.motion import motion_postprocess
-        from beverse.train import MOTION_INSTANCE, MOTION_SEGMENTATION, aligned_motion_labels
-
         assert self.motion is not None
         valid = ~torch.as_tensor(batch[HAS_INVALID_FRAME]).bool().cpu()
         if not bool(valid.any()):
@@ -219,8 +203,6 @@ def _make_view(dataroot: Path, version: str, scene_names: list[str], view: Path)
 def detection_metrics(result_path: Path, dataset: Any, evaluated: set[str], out_dir: Path
                       ) -> tuple[dict[str, float | None], str | None]:
     """Devkit detection metrics on the completely evaluated scenes; (null metrics, reason) when impossible."""
-    from beverse.metrics.detection import evaluate_nuscenes_detection
-
     dataroot, version = getattr(dataset, "dataroot", None), getattr(dataset, "version", None)
     if dataroot is None or version is None or not hasattr(dataset, "scenes"):
         return dict.fromkeys(DET_KEYS), "the dataset has no nuScenes dataroot behind it"
@@ -257,24 +239,16 @@ def _finite_or_none(value: Any) -> float | None:
 # ---------------------------------------------------------------------------------------------------------------
 # The evaluation
 # ---------------------------------------------------------------------------------------------------------------
-def _default_collate() -> Callable[[list[Any]], Any]:
-    from beverse.data.dataset import collate
-    return collate
-
-
 def evaluate(cfg: BEVerseConfig, model: nn.Module, dataset: Dataset, out_dir: str | Path, *,
              collate_fn: Callable[[list[Any]], Any] | None = None, batch_size: int = 1, workers: int = 0,
              limit: int | None = None, verbose: bool = True) -> dict[str, dict[str, float | None]]:
     """Run ``model`` over ``dataset`` (first ``limit`` samples), write ``results_nusc.json`` and ``metrics.json``
     into ``out_dir`` and return the metrics dict (see the module docstring)."""
-    from beverse.metrics.detection import write_submission
-    from beverse.train import to_device
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     data = Subset(dataset, range(min(limit, len(dataset)))) if limit is not None else dataset
     loader = DataLoader(data, batch_size=batch_size, shuffle=False, num_workers=workers,
-                        collate_fn=collate_fn or _default_collate())
+                        collate_fn=collate_fn or collate)
     device = next(model.parameters()).device
     acc = EvalAccumulator(cfg)
     head = cfg.head
@@ -317,8 +291,6 @@ def format_metrics(metrics: Mapping[str, Mapping[str, float | None]]) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from beverse.data.dataset import BEVerseDataset
-
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = get_config(args.config)

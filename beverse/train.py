@@ -37,12 +37,21 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from tqdm import tqdm
 
 from beverse import cli_args
+from beverse.batch import (FUTURE_EGOMOTIONS, GT_BOXES, GT_DEPTH, GT_LABELS, IMG_IS_VALID, INSTANCE_CENTERNESS,
+                           INSTANCE_FLOW, INSTANCE_OFFSET, MOTION_INSTANCE, MOTION_SEGMENTATION, SEMANTIC_INDICES,
+                           collate, to_device)
 from beverse.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from beverse.loading import Precision, add_runtime_arguments, load_model, resolve_device, resolve_precision
 from beverse.config import CLASS_NAMES, PRESETS, BEVerseConfig, ResNetConfig, SwinConfig, get_config
 from beverse.losses import (TASK_DET, TASK_MAP, TASK_MOTION, depth_loss, det_loss, det_targets, map_loss,
                             motion_loss, scale_task_losses)
+from beverse.data.dataset import BEVerseDataset
+from beverse.data.motion_labels import aligned_motion_labels
+from beverse.data.nuscenes import DataError
+from beverse.data.versions import resolve_version
 from beverse.model.beverse import BEVerse
+from beverse.model.resnet import convert_torchvision_resnet
+from beverse.model.swin import convert_imagenet_swin
 from beverse.schedule import OneCycleScheduler
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -64,13 +73,6 @@ LATEST = "latest.pth"
 LOG_FILE = "log.jsonl"
 CONFIG_FILE = "config.json"
 
-# Batch keys read here (produced by beverse.data.dataset.collate).
-GT_BOXES, GT_LABELS, SEMANTIC_INDICES, GT_DEPTH = "gt_boxes", "gt_labels", "semantic_indices", "gt_depth"
-FUTURE_EGOMOTIONS, IMG_IS_VALID, AUG_TRANSFORM = "future_egomotions", "img_is_valid", "aug_transform"
-MOTION_SEGMENTATION, MOTION_INSTANCE = "motion_segmentation", "motion_instance"
-INSTANCE_CENTERNESS, INSTANCE_OFFSET, INSTANCE_FLOW = "instance_centerness", "instance_offset", "instance_flow"
-RAW_MOTION_KEYS: tuple[str, ...] = (MOTION_SEGMENTATION, MOTION_INSTANCE, INSTANCE_CENTERNESS, INSTANCE_OFFSET,
-                                    INSTANCE_FLOW)
 # names used by beverse.losses.motion_loss for the aligned labels
 LOSS_MOTION_KEYS: dict[str, str] = {MOTION_SEGMENTATION: "segmentation", MOTION_INSTANCE: "instance",
                                     INSTANCE_CENTERNESS: "centerness", INSTANCE_OFFSET: "offset",
@@ -317,17 +319,6 @@ def build_sampler(dataset: Any, cbgs: bool, seed: int, info: DistInfo) -> Sample
 # ---------------------------------------------------------------------------------------------------------------
 # Batches, labels and losses
 # ---------------------------------------------------------------------------------------------------------------
-def to_device(obj: Any, device: torch.device) -> Any:
-    """Move every tensor of a (nested) batch to ``device``."""
-    if isinstance(obj, torch.Tensor):
-        return obj.to(device, non_blocking=True)
-    if isinstance(obj, Mapping):
-        return {k: to_device(v, device) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(to_device(v, device) for v in obj)
-    return obj
-
-
 def to_float32(obj: Any) -> Any:
     """Every floating tensor of a (nested) output structure as float32 (autocast outputs are bf16 / fp16)."""
     if isinstance(obj, torch.Tensor):
@@ -337,21 +328,6 @@ def to_float32(obj: Any) -> Any:
     if isinstance(obj, (list, tuple)):
         return type(obj)(to_float32(v) for v in obj)
     return obj
-
-
-def aligned_motion_labels(batch: Mapping[str, Any], cfg: BEVerseConfig, augmented: bool = True
-                          ) -> dict[str, torch.Tensor]:
-    """The batch's raw motion labels warped into the present frame (docs/PAPER_TO_CODE.md §7.6), keyed as in the batch.
-
-    ``augmented``: conjugate by the batch's ``aug_transform`` (training); evaluation targets use the identity.
-    """
-    from beverse.data.labels import align_motion_labels
-
-    raw = {k: batch[k] for k in RAW_MOTION_KEYS if k in batch}
-    if not raw or cfg.head.motion is None:
-        return {}
-    aug = batch.get(AUG_TRANSFORM) if augmented else None
-    return align_motion_labels(raw, batch[FUTURE_EGOMOTIONS], aug, cfg.head.motion.grid)
 
 
 def future_distribution_inputs(aligned: Mapping[str, torch.Tensor], n_future: int) -> torch.Tensor:
@@ -418,9 +394,6 @@ def load_imagenet_backbone(model: BEVerse, path: str | os.PathLike) -> tuple[lis
 
     Returns (missing, unexpected) key lists of the backbone load.
     """
-    from beverse.model.resnet import convert_torchvision_resnet
-    from beverse.model.swin import convert_imagenet_swin
-
     obj = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(obj, dict):
         raise CheckpointError(f"{path}: expected a state dict, found {type(obj).__name__}")
@@ -461,18 +434,9 @@ class LogWindow:
         return {k: v / max(self.count, 1) for k, v in self.sums.items()}
 
 
-def _default_collate() -> Callable[[list[Any]], Any]:
-    from beverse.data.dataset import collate
-    return collate
-
-
 def build_train_dataset(cfg: BEVerseConfig, args: argparse.Namespace, rank: int = 0) -> Dataset:
     """The augmented training set of ``args`` (version defaults to the dataroot's only ``v1.0-*`` folder);
     augmentation seeded by (seed, rank)."""
-    from beverse.data.dataset import BEVerseDataset
-    from beverse.data.nuscenes import DataError
-    from beverse.evaluate import resolve_version
-
     version = resolve_version(args.dataroot, args.version)
     seed = args.seed * 1000 + rank
     depth = getattr(args, "depth_weight", 0.0) > 0
@@ -503,7 +467,7 @@ class Trainer:
         seed_everything(args.seed, self.info.rank)
         self.out = Path(args.out)
         self.dataset = dataset if dataset is not None else build_train_dataset(cfg, args, self.info.rank)
-        self.collate_fn = collate_fn or _default_collate()
+        self.collate_fn = collate_fn or collate
         self.batch_size = args.batch_size or PAPER_BATCH_SIZE.get(cfg.name, DEFAULT_BATCH_SIZE)
         self.sampler = build_sampler(self.dataset, args.cbgs, args.seed, self.info)
         self.iters_per_epoch = math.ceil(len(self.sampler) / self.batch_size)  # type: ignore[arg-type]

@@ -15,10 +15,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 from train_fakes import FakeBEVDataset, fake_collate, toy_config  # noqa: E402
 
 from beverse.evaluate import (DEMO_CHECKPOINT, DET_KEYS, EVAL_SPLIT_NAME, MAP_KEYS, MOTION_KEYS,  # noqa: E402
-                              _make_view, complete_scenes, default_checkpoint, evaluate, format_metrics,
-                              resolve_version)
+                              _make_view, complete_scenes, default_checkpoint, evaluate, format_metrics)
+from beverse.data.motion_labels import aligned_motion_labels  # noqa: E402
+from beverse.data.versions import resolve_version  # noqa: E402
 from beverse.model.beverse import BEVerse  # noqa: E402
-from beverse.train import aligned_motion_labels  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_DATA = REPO / "sample_data"

@@ -25,7 +25,7 @@ SAMPLE_DATA = REPO / "sample_data"
 
 def _args(out: Path, *extra: str) -> object:
     return parse_args(["--config", "nano", "--dataroot", "unused", "--out", str(out), "--batch-size", "1",
-                       "--log-every", "1", "--threads", "1", *extra])
+                       "--log-every", "1", "--threads", "1", "--precision", "fp32", *extra])
 
 
 def _expected_loss_keys(cfg) -> set[str]:

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from PIL import Image, UnidentifiedImageError
 
+from beverse.batch import collate  # the batch contract's collate, re-exported for the data loaders
 from beverse.config import CAMERA_NAMES, CLASS_NAMES, DET_GRID, MAP_GRID, MOTION_GRID, BEVerseConfig, BEVGrid
 from beverse.data.augmentation import (BevAug, apply_image_aug, augment_boxes, augment_extrinsics, augment_points,
                                        bev_aug_matrix, image_aug_matrices, rotate_boxes, sample_bev_aug,
@@ -349,16 +350,3 @@ def quaternion_yaw_from_matrix(pose: np.ndarray) -> float:
     return float(np.arctan2(pose[1, 0], pose[0, 0]))
 
 
-_STACKED = ("imgs", "rots", "trans", "intrins", "post_rots", "post_trans", "future_egomotions", "img_is_valid",
-            "aug_transform", "semantic_indices", "motion_segmentation", "motion_instance", "instance_centerness",
-            "instance_offset", "instance_flow", "gt_depth")
-_LISTED = ("gt_boxes", "gt_labels", "meta")
-
-
-def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Batch items: tensors stacked on a new dim 0, ``has_invalid_frame`` -> [B] bool, boxes/labels/meta lists."""
-    batch: dict[str, Any] = {k: torch.stack([it[k] for it in items]) for k in _STACKED if k in items[0]}
-    batch["has_invalid_frame"] = torch.tensor([bool(it["has_invalid_frame"]) for it in items], dtype=torch.bool)
-    for k in _LISTED:
-        batch[k] = [it[k] for it in items]
-    return batch

@@ -316,6 +316,7 @@ class FusedResFuturePrediction(_Folded):
         latent, state = to_cl(latent), to_cl(state)
         lat = F.conv2d(latent, self.w_latent, self.b_latent, padding=1)
         lat_offset, lat_gates, lat_tilde = lat[:, :co], lat[:, co:co + 2 * c], lat[:, co + 2 * c:]
+        state = state.to(lat.dtype)  # the convolutions' dtype (bf16 / fp16 under autocast): lerp needs one dtype
         outs = []
         for _ in range(self.n_future):
             s = F.conv2d(state, self.w_state, padding=1)

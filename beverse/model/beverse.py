@@ -17,6 +17,7 @@ from typing import Any
 import torch
 import torch.nn as nn
 
+from beverse.batch import AUG_TRANSFORM, FUTURE_EGOMOTIONS, IMG_IS_VALID, IMGS, camera_geometry
 from beverse.config import BEVerseConfig, BEVGrid
 from beverse.model.image_encoder import FPN_LSS, build_backbone
 from beverse.model.multitask_head import MultiTaskHead
@@ -54,11 +55,6 @@ class StageOutputs:
     outputs: dict[str, Any] = field(default_factory=dict)
     grids: dict[str, BEVGrid] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
-
-
-def camera_geometry(batch: dict[str, torch.Tensor]) -> CameraGeometry:
-    """Calibration tensors of a batch (``[B, S, N, ...]``)."""
-    return CameraGeometry(batch["rots"], batch["trans"], batch["intrins"], batch["post_rots"], batch["post_trans"])
 
 
 class _Timer:
@@ -132,7 +128,7 @@ class BEVerse(nn.Module):
         """
         out = StageOutputs()
         t = out.timings
-        imgs = batch["imgs"]
+        imgs = batch[IMGS]
         if imgs.dim() != 6 or tuple(imgs.shape[-3:]) != (3, *self.cfg.image_encoder.image_size):
             raise ValueError(f"imgs must be [B, S, N, 3, {self.cfg.image_encoder.image_size[0]}, "
                              f"{self.cfg.image_encoder.image_size[1]}] for preset {self.cfg.name}, got {tuple(imgs.shape)}")
@@ -153,8 +149,8 @@ class BEVerse(nn.Module):
         if stop_after <= Stage.BEV_FRAMES:
             return out
         with _Timer(t, "temporal"):
-            out.present_bev = self.spatio_temporal(out.bev_frames, batch["future_egomotions"],
-                                                   batch.get("img_is_valid"), batch.get("aug_transform"),
+            out.present_bev = self.spatio_temporal(out.bev_frames, batch[FUTURE_EGOMOTIONS],
+                                                   batch.get(IMG_IS_VALID), batch.get(AUG_TRANSFORM),
                                                    align=align, temporal=temporal)
         if stop_after <= Stage.PRESENT_BEV:
             return out
