@@ -285,3 +285,30 @@ def test_annotation_contexts_round_trip_through_an_rrd(tmp_path):
     assert diff[1][0] == "correct class (TP)" and diff[1][1] == _rgba(DIFF_COLORS["true_positive"])
     assert len(contexts["/bev/motion/motion_instances"]) == 256
     assert seg and list(seg[0][0]) == [0, 1, 4, 255]  # (0,0) agree, (1,1) TP, (2,3) wrong class, no label
+
+
+def test_depth_debug_panels_are_full_size_with_their_scales():
+    from beverse.data.depth import feature_cell_pixels
+
+    h, w = 128, 352
+    cam = _camera((h, w))
+    cam.expected_depth = np.full((8, 22), 20.0, np.float32)
+    cam.entropy = np.full((8, 22), 1.0, np.float32)
+    panels = L.depth_debug_panels(cam)
+    assert set(panels) == {"expected_depth", "depth_entropy"}  # no GT depth: no GT / error panels
+    gt = np.zeros((h, w), np.float32)
+    rows, cols = feature_cell_pixels((h, w), 16)
+    gt[np.ix_(rows, cols)] = 25.0  # error 5 m at every cell
+    cam.gt_depth = gt
+    panels = L.depth_debug_panels(cam)
+    assert set(panels) == {"expected_depth", "depth_entropy", "gt_depth", "depth_abs_error"}
+    title_h = L.ROW_H + 2
+    for key, pic in panels.items():
+        assert pic.shape[1] == w and pic.shape[0] > h + title_h, key
+        x0, x1 = L.bar_geometry(w)
+        bar = L.legend_for(key).bar
+        assert any(np.array_equal(pic[y, x0:x1], bar.ramp(x1 - x0)) for y in range(h, pic.shape[0])), key
+    body = panels["expected_depth"][title_h:title_h + h]
+    assert (body == L.legend_for("expected_depth").bar.colors(np.array([20.0]))[0]).all()
+    err = panels["depth_abs_error"][title_h:title_h + h]
+    assert (err == L.depth_error_rgb(np.array([[5.0]], np.float32))[0, 0]).all()

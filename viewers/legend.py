@@ -60,8 +60,9 @@ DEPTH_ERROR_CMAP = cv2.COLORMAP_INFERNO
 """Colour map of the depth error (not turbo, so an error image cannot be mistaken for a depth image)."""
 FEATURE_NORM_CMAP = cv2.COLORMAP_JET
 """Colour map of :func:`viewers.bev_layers.feature_norm_rgb` (its code passes ``cmap=2``, which is JET)."""
-NO_DEPTH_COLOR: RGB = (0, 0, 0)
-"""Pixels without GT depth in :func:`gt_depth_rgb` / :func:`depth_error_rgb`."""
+NO_DEPTH_COLOR: RGB = (128, 128, 128)
+"""Pixels without GT depth in :func:`gt_depth_rgb` / :func:`depth_error_rgb` (neutral grey: neither colour map
+reaches it, and an error of 0 is black in inferno)."""
 FUTURE_STEP_S = 0.5
 """Seconds between prediction horizon steps (nuScenes keyframes, 2 Hz)."""
 
@@ -202,7 +203,7 @@ def dashed_segments(segments: np.ndarray, dash: float, gap: float, owner: np.nda
 
 
 def gt_depth_rgb(gt_depth: np.ndarray, max_depth: float = MAX_DEPTH) -> np.ndarray:
-    """GT depth ``[H, W]`` metres (0 = none) -> the expected-depth colour scale (turbo, 0..max_depth), no GT black."""
+    """GT depth ``[H, W]`` metres (0 = none) -> the expected-depth colour scale (turbo, 0..max_depth), no GT grey."""
     gt = np.asarray(gt_depth, np.float32)
     out = colormap(gt, 0.0, max_depth)
     out[~(gt > 0)] = NO_DEPTH_COLOR
@@ -210,7 +211,7 @@ def gt_depth_rgb(gt_depth: np.ndarray, max_depth: float = MAX_DEPTH) -> np.ndarr
 
 
 def depth_error_rgb(abs_error: np.ndarray, max_error: float = MAX_DEPTH_ERROR) -> np.ndarray:
-    """Absolute depth error ``[H, W]`` metres (NaN = no GT) -> inferno 0..max_error, no GT black."""
+    """Absolute depth error ``[H, W]`` metres (NaN = no GT) -> inferno 0..max_error, no GT grey."""
     err = np.asarray(abs_error, np.float32)
     out = colormap(err, 0.0, max_error, DEPTH_ERROR_CMAP)
     out[~np.isfinite(err)] = NO_DEPTH_COLOR
@@ -315,10 +316,10 @@ def all_legends(max_depth: float = MAX_DEPTH, max_entropy: float = MAX_ENTROPY,
                bar=ColorBar("feature L2 norm", "of the 99.5th percentile", 0.0, 1.0, (0.0, 0.5, 1.0),
                             FEATURE_NORM_CMAP, relative=True), note="scale per frame"),
         Legend("expected_depth", "expected depth", bar=depth_bar(max_depth, "expected depth")),
-        Legend("gt_depth", "GT depth", bar=depth_bar(max_depth, "GT depth"), note="black: no GT"),
+        Legend("gt_depth", "GT depth", bar=depth_bar(max_depth, "GT depth"), note="grey: no GT"),
         Legend("depth_entropy", "depth entropy", bar=entropy_bar(max_entropy),
                note=f"max = log(bins) = {max_entropy:.2f}: uniform"),
-        Legend("depth_abs_error", "depth error", bar=depth_error_bar(max_error), note="black: no GT"),
+        Legend("depth_abs_error", "depth error", bar=depth_error_bar(max_error), note="grey: no GT"),
         Legend("lifted_points", "lifted frustum points", bar=probability_bar("depth-bin probability")),
         Legend("probe_ray", "depth probe ray", bar=ColorBar("bin probability", "of the ray's max", 0.0, 1.0,
                                                             (0.0, 0.5, 1.0), relative=True),
@@ -625,6 +626,63 @@ def swatch_lut(swatches: Sequence[Swatch]) -> np.ndarray:
         if s.class_id is not None and 0 <= s.class_id < 256:
             lut[s.class_id] = s.color
     return lut
+
+
+def with_colorbar(image: np.ndarray, bar: ColorBar, title: str | None = None, bar_height: int = 10,
+                  background: RGB = (255, 255, 255)) -> np.ndarray:
+    """``image [H, W, 3]`` with a title line above (optional) and ``bar``'s ramp, ticks and unit below, as one
+    picture ``[H + extra, W, 3]`` (for panels shown without a separate legend, e.g. the depth-debugging view)."""
+    img = np.asarray(image, np.uint8)
+    h, w = img.shape[:2]
+    parts = []
+    if title:
+        head = np.empty((ROW_H + 2, w, 3), np.uint8)
+        head[:] = background
+        _text(head, _fit_text(title, w - 2 * PAD, TITLE_SCALE), (PAD, 14), TITLE_SCALE)
+        parts.append(head)
+    parts.append(img)
+    foot = np.empty((bar_height + 2 * ROW_H - 2, w, 3), np.uint8)
+    foot[:] = background
+    x0, x1 = bar_geometry(w)
+    foot[3:3 + bar_height, x0:x1] = bar.ramp(max(x1 - x0, 1))[None]
+    for t in bar.ticks:
+        tx = int(round(x0 + (t - bar.vmin) / max(bar.vmax - bar.vmin, 1e-12) * (x1 - 1 - x0)))
+        cv2.line(foot, (tx, 3 + bar_height), (tx, 6 + bar_height), TEXT_COLOR, 1)
+        sx = _tick_text(t)
+        tw = _text_width(sx, 0.36)
+        _text(foot, sx, (int(np.clip(tx - tw // 2, 0, w - tw)), bar_height + 17), 0.36)
+    _text(foot, _fit_text(f"{bar.label} ({bar.unit})", w - 2 * PAD, 0.36), (PAD, bar_height + 2 * ROW_H - 6), 0.36)
+    parts.append(foot)
+    return np.concatenate(parts, 0)
+
+
+def depth_debug_panels(cam, max_depth: float = MAX_DEPTH, max_entropy: float = MAX_ENTROPY,
+                       max_error: float = MAX_DEPTH_ERROR) -> dict[str, np.ndarray]:
+    """The depth-debugging pictures of one :class:`viewers.frame.CameraView` at network-input size ``[H, W]``
+    (feature-grid maps upsampled nearest, so each cell is the block of pixels it covers), each with its colour bar:
+    ``expected_depth`` (m), ``depth_entropy`` (nats), and when the camera has GT depth ``gt_depth`` (m, same scale)
+    and ``depth_abs_error`` (m, at the feature cells' frustum pixels; grey = no GT)."""
+    from viewers.worst_frames import camera_depth_error
+
+    h, w = cam.image.shape[:2]
+
+    def up(rgb: np.ndarray) -> np.ndarray:
+        return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_NEAREST)
+
+    legends = all_legends(max_depth, max_entropy, max_error)
+    out = {
+        "expected_depth": with_colorbar(up(legends["expected_depth"].bar.colors(cam.expected_depth)),
+                                        legends["expected_depth"].bar, f"{cam.name}: expected depth"),
+        "depth_entropy": with_colorbar(up(legends["depth_entropy"].bar.colors(cam.entropy)),
+                                       legends["depth_entropy"].bar, f"{cam.name}: depth entropy"),
+    }
+    cells = camera_depth_error(cam)
+    if cells is not None:
+        out["gt_depth"] = with_colorbar(gt_depth_rgb(cam.gt_depth, max_depth), legends["gt_depth"].bar,
+                                        f"{cam.name}: GT depth")
+        out["depth_abs_error"] = with_colorbar(up(depth_error_rgb(cells[1], max_error)),
+                                               legends["depth_abs_error"].bar, f"{cam.name}: |expected - GT|")
+    return out
 
 
 def legends_for_layers(layers: Mapping[BevLayer, object] | Sequence[BevLayer]) -> list[Legend]:
