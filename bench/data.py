@@ -8,6 +8,9 @@ child's RSS after its imports, before the open):
 * ``dataset``: ``BEVerseDataset(...)`` on the built index (what ``beverse serve`` / ``train`` do at start);
 * ``plain``: :class:`beverse.data.nuscenes.NuScenesTables` (all JSON in memory);
 * ``devkit``: ``nuscenes.NuScenes(...)`` when nuscenes-devkit is importable (``make devkit``);
+* ``map``: map-vector extraction per sample (``--map-poses`` random ego poses) through the STRtree and by clipping
+  every record, on the dataroot's first map location and on it tiled ``--map-tiles`` x ``--map-tiles`` (6 x 6 of
+  the sample map = 369k nodes, 10k polygons, 62 MB: the size of nuScenes' boston-seaport);
 * ``loader``: ``--iters`` (200) batches from a ``DataLoader`` with ``--workers`` (4) workers over the training
   dataset on the index (no model): per worker RSS, USS and PSS after the first batch and at the end (psutil), and the
   parent's RSS before the workers start. ``--loader-plain`` measures the same with the plain reader.
@@ -43,7 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="parent folder for the index built here (default: a temporary folder, removed after)")
     p.add_argument("--workers", type=int, default=4, help="loader workers (default 4)")
     p.add_argument("--iters", type=int, default=200, help="loader batches (default 200)")
-    p.add_argument("--skip", default="", help="comma-separated parts to skip: " + ",".join(MODES + ("loader",)))
+    p.add_argument("--skip", default="", help="comma-separated parts to skip: " + ",".join(MODES + ("map", "loader")))
+    p.add_argument("--map-tiles", type=int, default=6, help="tiling of the map for the real-size map timing")
+    p.add_argument("--map-poses", type=int, default=20, help="random ego poses per map timing")
     p.add_argument("--loader-plain", action="store_true", help="also measure the loader on the plain reader")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--child-index-dir", default=None, help=argparse.SUPPRESS)
@@ -165,6 +170,40 @@ def _run_child(args: argparse.Namespace, mode: str, index_dir: Path, index: bool
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def _map_timing(args: argparse.Namespace, scratch: Path) -> dict[str, Any]:
+    import numpy as np
+
+    from beverse.data.map_vectors import MapExpansion, extract_map_vectors
+    from beverse.synth.maps import tile_expansion
+
+    src = sorted((args.dataroot / "maps" / "expansion").glob("*.json"), key=lambda p: -p.stat().st_size)[0]
+    data = json.loads(src.read_text())
+    tiled = scratch / "tiled-map.json"
+    tiled.write_text(json.dumps(tile_expansion(data, args.map_tiles, args.map_tiles)))
+    out: dict[str, Any] = {}
+    for name, path in (("sample_map", src), ("tiled_map", tiled)):
+        t0 = time.perf_counter()
+        m = MapExpansion(path)
+        load_s = time.perf_counter() - t0
+        w, h = (float(v) for v in json.loads(path.read_text())["canvas_edge"])
+        rng = np.random.default_rng(0)
+        poses = [(np.array([rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.9) * h]), rng.uniform(-3.1, 3.1))
+                 for _ in range(args.map_poses)]
+        t0 = time.perf_counter()
+        extract_map_vectors(m, *poses[0])  # builds the geometries and trees
+        build_s = time.perf_counter() - t0
+        row: dict[str, Any] = {"nodes": len(m.nodes), "polygons": len(m.polygons), "mb": round(path.stat().st_size / 1e6, 1),
+                               "load_s": round(load_s, 3), "geometry_build_s": round(build_s, 3)}
+        for label, index in (("strtree_ms", True), ("every_record_prebuilt_ms", False)):
+            t0 = time.perf_counter()
+            n = sum(len(extract_map_vectors(m, xy, yaw, spatial_index=index)) for xy, yaw in poses)
+            row[label] = round((time.perf_counter() - t0) / len(poses) * 1e3, 2)
+            row["vectors_per_sample"] = round(n / len(poses), 1)
+        out[name] = row
+    tiled.unlink()
+    return out
+
+
 def _devkit_available() -> bool:
     proc = subprocess.run([sys.executable, "-c", "import nuscenes.nuscenes"], capture_output=True, cwd=REPO)
     if proc.returncode == 0:
@@ -209,6 +248,8 @@ def main(args: argparse.Namespace) -> int:
             if mode != "index_first" and "index_first" in skip and mode in ("index_second", "dataset"):
                 _run_child(args, "index_first", index_dir)
             res[mode] = _run_child(args, mode, index_dir)
+        if "map" not in skip:
+            res["map"] = _map_timing(args, parent)
         if "loader" not in skip:
             res["loader"] = _run_child(args, "loader", index_dir)
             if args.loader_plain:
@@ -245,6 +286,10 @@ def _render(res: dict[str, Any]) -> str:
     text = (f"{res['dataroot']} / {res['version']}: {res['table_bytes'] / 1e6:.0f} MB of tables\n\n"
             + table(["open", "seconds", "peak RSS MiB", "RSS after imports MiB", "time / devkit",
                      "peak RSS / devkit"], rows))
+    for name, row in res.get("map", {}).items():
+        text += (f"\n\n{name} ({row['nodes']} nodes, {row['polygons']} polygons, {row['mb']} MB): "
+                 f"{row['strtree_ms']} ms per sample with the STRtree, {row['every_record_prebuilt_ms']} ms clipping every "
+                 f"record ({row['vectors_per_sample']} vectors; geometries built once in {row['geometry_build_s']} s)")
     for key in ("loader", "loader_plain"):
         ld = res.get(key)
         if ld and "seconds" in ld:
