@@ -8,7 +8,7 @@ import torch
 from beverse.config import MOTION_GRID, get_config
 from beverse.metrics.detection import evaluate_nuscenes_detection, write_submission
 from beverse.metrics.map_iou import IntersectionOverUnion, MapIoU
-from beverse.metrics.motion import MotionMetrics, PanopticMetric, central_slice, evaluation_ranges
+from beverse.metrics.motion import MotionMetrics, PanopticMetric, central_slice, evaluation_ranges, segment_iou
 
 
 def test_map_iou_hand_masks_accumulate():
@@ -84,10 +84,59 @@ def test_vpq_false_positive_false_negative_and_partial_iou():
     pm2 = PanopticMetric()
     pm2.update(pred2, gt2)
     assert (pm2.tp[1], pm2.fp[1], pm2.fn[1]) == (0.0, 1.0, 1.0) and float(pm2.compute()["pq"][1]) == 0.0
-    # IoU exactly 1/2 matches: the official (conf + 1e-9) / (union + 1e-9) > 0.5 tips it over
+    # IoU exactly 1/2 does not match (FIERY's official float32 IoU, test below): 1 FP + 1 FN
     pm3 = PanopticMetric()
     pm3.update(_seq(1, h, w, {0: [(1, 0, 1, 0, 2)]}), gt2)
-    assert pm3.tp[1] == 1.0 and float(pm3.compute()["pq"][1]) == pytest.approx(0.5)
+    assert (pm3.tp[1], pm3.fp[1], pm3.fn[1]) == (0.0, 1.0, 1.0) and float(pm3.compute()["pq"][1]) == 0.0
+
+
+def test_segment_iou_is_the_official_float32_value():
+    # in float32 the 1e-9 vanishes: (1 + 1e-9) / (2 + 1e-9) is exactly 0.5 (in float64 it is 0.50000000025)
+    assert (1 + 1e-9) / (2 + 1e-9) > 0.5
+    iou = segment_iou(torch.tensor([1, 2, 4, 3, 0, 0]), torch.tensor([2, 4, 8, 5, 3, 0]))
+    assert iou.dtype == torch.float32
+    assert iou.tolist() == [0.5, 0.5, 0.5, pytest.approx(0.6), pytest.approx(1e-9 / 3), 0.0]  # 0 / 3: eps / 3
+    assert not bool((iou[:3] > 0.5).any())
+
+
+@pytest.mark.parametrize("inter,gt_px,pred_px,matched", [
+    (1, 2, 1, False),  # 1 / 2: a 2-cell car, the prediction covers one cell
+    (2, 4, 2, False),  # 2 / 4
+    (2, 2, 4, False),  # 2 / 4, the prediction twice the car
+    (3, 4, 5, False),  # 3 / 6 = 1/2 with a partial overlap
+    (3, 5, 3, True),  # 3 / 5 = 0.6
+    (2, 3, 2, True),  # 2 / 3
+])
+def test_vpq_hand_made_ties(inter, gt_px, pred_px, matched):
+    """One row of cells: the GT car on cells [0, gt_px), the prediction on [gt_px - inter, gt_px - inter + pred_px)
+    (inter cells in common); IoU = inter / (gt_px + pred_px - inter)."""
+    w = 12
+    gt = torch.zeros(1, 1, 1, w, dtype=torch.long)
+    gt[..., :gt_px] = 1
+    pred = torch.zeros_like(gt)
+    start = gt_px - inter
+    pred[..., start:start + pred_px] = 5
+    assert int(((gt > 0) & (pred > 0)).sum()) == inter
+    pm = PanopticMetric()
+    pm.update(pred, gt)
+    iou = inter / (gt_px + pred_px - inter)
+    if matched:
+        assert (pm.tp[1], pm.fp[1], pm.fn[1]) == (1.0, 0.0, 0.0)
+        assert float(pm.compute()["pq"][1]) == pytest.approx(iou, rel=1e-6)
+    else:
+        assert (pm.tp[1], pm.fp[1], pm.fn[1]) == (0.0, 1.0, 1.0) and float(pm.compute()["pq"][1]) == 0.0
+
+
+def test_vpq_tie_on_the_background_segment():
+    """The background ('stuff') segment follows the same rule: background IoU exactly 1/2 is not a match."""
+    gt = torch.zeros(1, 1, 1, 4, dtype=torch.long)
+    gt[..., 2:] = 1  # background 2 cells, car 2 cells
+    pred = torch.full_like(gt, 3)
+    pred[..., 0] = 0  # predicted background 1 cell (inside GT background): IoU 1 / 2; car: 2 / 3
+    pm = PanopticMetric()
+    pm.update(pred, gt)
+    assert pm.tp.tolist() == [0.0, 1.0] and pm.fn[0] == 0  # no background TP; stuff is not counted as FN/FP
+    assert float(pm.iou[1]) == pytest.approx(2 / 3, rel=1e-6)
 
 
 def test_evaluation_ranges_from_grid():

@@ -10,7 +10,7 @@ import torch
 from beverse.config import BEVGrid
 from beverse.metrics.map_iou import IntersectionOverUnion
 
-__all__ = ["central_slice", "evaluation_ranges", "PanopticMetric", "MotionMetrics"]
+__all__ = ["central_slice", "evaluation_ranges", "segment_iou", "PanopticMetric", "MotionMetrics"]
 
 VEHICLE: int = 1
 IOU_MATCH: float = 0.5
@@ -40,12 +40,23 @@ def evaluation_ranges(grid: BEVGrid, crop_m: float = CENTRE_CROP_M) -> dict[str,
     }
 
 
+def segment_iou(intersection: torch.Tensor, union: torch.Tensor) -> torch.Tensor:
+    """IoU of pixel counts as FIERY's official metric computes it: float32 ``(i + 1e-9) / (u + 1e-9)`` where
+    ``u > 0``, else 0 (so ``1 / 2`` gives exactly 0.5, which does not pass the ``> 0.5`` match)."""
+    i32, u32 = intersection.to(torch.float32), union.to(torch.float32)
+    return torch.where(union > 0, (i32 + 1e-9) / (u32 + 1e-9), torch.zeros_like(i32))
+
+
 class PanopticMetric:
     """Video panoptic quality with classes {0 background (stuff), 1 vehicle (thing)} (docs/PAPER_TO_CODE.md §9.3).
 
     Per frame, segments are the background and each instance id; a GT and a predicted segment match when their
-    IoU > 0.5 and their classes agree (IoU = (intersection + 1e-9) / (union + 1e-9) as the official metric, so an
-    exact 1/2 matches). Within a sequence a vehicle match whose GT instance was previously matched
+    IoU > 0.5 and their classes agree. The IoU is computed exactly as FIERY's official ``PanopticMetric``: in
+    float32, ``(intersection + 1e-9) / (union + 1e-9)``. In float32 ``1 + 1e-9 == 1`` (the epsilon is below half an
+    ulp of any count >= 1), so an exact one-half IoU stays 0.5 and does **not** match (it would in float64, where
+    ``(1 + 1e-9) / (2 + 1e-9) > 0.5``); on a coarse motion grid such ties are common. The matched segments' float32
+    IoUs are summed in float64 (the official sums in float32: the decisions and per-segment values are identical,
+    the sum differs by float32 rounding only). Within a sequence a vehicle match whose GT instance was previously matched
     to a different predicted id counts one FP and one FN (and the mapping is updated) instead of a TP. Unmatched GT
     instances are FN, unmatched predicted instances (all of which overlap non-void GT here) are FP.
     PQ = sum IoU / max(TP + FP/2 + FN/2, 1), SQ = sum IoU / max(TP, 1), RQ = TP / max(TP + FP/2 + FN/2, 1).
@@ -75,9 +86,9 @@ class PanopticMetric:
     def _frame(self, pred: torch.Tensor, gt: torch.Tensor, mapping: dict[int, int]) -> None:
         p, g = pred.reshape(-1), gt.reshape(-1)
         n = int(max(p.max(), g.max())) + 1  # segment 0 = background, i = instance i
-        conf = torch.bincount(g * n + p, minlength=n * n).reshape(n, n).to(torch.float64)  # [gt, pred]
+        conf = torch.bincount(g * n + p, minlength=n * n).reshape(n, n)  # [gt, pred] pixel counts (int64)
         union = conf.sum(0, keepdim=True) + conf.sum(1, keepdim=True) - conf
-        iou = torch.where(union > 0, (conf + 1e-9) / (union + 1e-9), torch.zeros_like(conf))
+        iou = segment_iou(conf, union)
         gt_present = conf.sum(1) > 0
         pred_present = conf.sum(0) > 0
         cls = torch.ones(n, dtype=torch.long)
@@ -96,7 +107,7 @@ class PanopticMetric:
                     continue
                 mapping[gi] = pi
             self.tp[c] += 1
-            self.iou[c] += iou[gi, pi]
+            self.iou[c] += float(iou[gi, pi])
         for gi in range(1, n):
             if gt_present[gi] and gi not in matched_gt:
                 self.fn[VEHICLE] += 1
