@@ -2,7 +2,7 @@
 encoded; the MP4 is decoded back with OpenCV: frame count, size, pixels within codec tolerance of the composed
 pictures, the legend region present; the command line writes a playable H.264 file of sample_data.
 
-``BEVERSE_UPDATE_DOCS=1`` also rewrites docs/export_video_frame.png (a demo-checkpoint keyframe of sample_data)."""
+Headless Chromium plays the file (a <video> element decodes it). ``BEVERSE_UPDATE_DOCS=1`` also rewrites docs/export_video_frame.png (a demo-checkpoint keyframe of sample_data)."""
 from __future__ import annotations
 
 import os
@@ -100,6 +100,48 @@ def test_export_decodes_back_to_the_composed_pictures(frames, tmp_path):
         head = out.read_bytes()[:4096]
         assert b"ftyp" in head and b"avc1" in out.read_bytes()  # H.264 in MP4, what browsers play
         assert head.find(b"moov") != -1 or head.find(b"mdat") == -1  # faststart: moov before mdat
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync"]
+
+
+@pytest.mark.skipif(not CHROMIUM.exists() or not h264_available(), reason="needs Debian chromium and imageio-ffmpeg")
+def test_exported_mp4_plays_in_chromium(frames, tmp_path):
+    """Headless Chromium loads the file in a <video> element: decodes its size and duration, no media error."""
+    import functools
+    import http.server
+    import threading
+
+    from playwright.sync_api import sync_playwright
+
+    export_video(frames[:2], tmp_path / "play.mp4", fps=2.0, options=SMALL)
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(tmp_path))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}/play.mp4"
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=FLAGS)
+            try:
+                page = browser.new_page()
+                page.set_content(f'<video id="v" muted preload="auto" src="{url}"></video>')
+                page.wait_for_function("(() => { const v = document.getElementById('v'); "
+                                       "return v.readyState >= 2 || v.error !== null; })()", timeout=30_000)
+                state = page.evaluate("(() => { const v = document.getElementById('v'); return "
+                                      "{error: v.error && v.error.code, w: v.videoWidth, h: v.videoHeight, "
+                                      "duration: v.duration}; })()")
+            finally:
+                browser.close()
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(timeout=5)
+    h, w = compose(frames[0], SMALL).image.shape[:2]
+    assert state["error"] is None and (state["w"], state["h"]) == (w, h)
+    assert state["duration"] == pytest.approx(1.0, abs=0.05)  # 2 frames at 2 fps
 
 
 def test_writer_rejects_bad_frames(tmp_path):
