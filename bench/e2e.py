@@ -31,6 +31,7 @@ from typing import Any
 import torch
 
 from bench.common import emit, machine, peak_rss_mib, table
+from bench.precision import bf16_frame_metrics
 from beverse.config import PRESETS, BEVGrid, get_config
 from beverse.info import count_flops
 from beverse.inference.fuse import fuse
@@ -252,6 +253,9 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast:
             redec_check[task] = max_diff(same.outputs[task], stream.outputs[task])
 
         reference = None if autocast else reference_run(reference_model, batch, stream, reps, warmup, grids)
+        past = ref.bev_frames[:, :-1]  # fused bf16 vs fp32 streaming frames (bench.precision)
+        bf16 = {} if autocast else bf16_frame_metrics(reference_model, lambda m: streaming_forward(m, batch, past),
+                                                      reps, warmup)
 
     autocast_check = None
     if autocast:  # accuracy of the reduced-precision run against fp32, relative to each output's magnitude
@@ -293,6 +297,7 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast:
         "peak_rss_mib": peak_rss_mib(), "autocast": autocast, "autocast_vs_fp32": autocast_check,
         "params": reference_model.trainable_parameters(),
         "reference": reference,
+        **bf16,
     }
     # the goals are set for the nano preset on 2 cores; other presets report the same numbers without a verdict
     res["goals"] = {k: {"goal": g, "value": res[k], "met": (res[k] <= g if k != "streaming_speedup" else res[k] >= g)}
@@ -378,6 +383,7 @@ def main(args: argparse.Namespace) -> int:
     head = results[0]
     res = {"bench": "e2e", "quick": bool(args.quick), "machine": machine(), "results": results,
            "config": head["config"], "frame_s": head["frame_s"], "streaming_speedup": head["streaming_speedup"],
-           "redecode_fraction": head["redecode_fraction"], "goals": head["goals"]}
+           "redecode_fraction": head["redecode_fraction"], "goals": head["goals"],
+           **{k: v for k, v in head.items() if "bf16" in k or k == "fp32_frame_s"}}
     emit(res, args, render_all)
     return 0
