@@ -1,0 +1,83 @@
+"""Sharding work over ``torchrun`` processes and gathering the results (evaluation, recording).
+
+A launcher (``torchrun --nproc_per_node N -m beverse eval ...``) starts N processes with ``RANK`` / ``WORLD_SIZE``
+in their environment. Each process takes its shard of the work, and the results are gathered on rank 0 in the order
+a single process would have produced them, so anything computed from them there (metrics, a submission file) is
+identical to a one-process run:
+
+* :func:`shard_indices` -- a contiguous block of ``range(n)`` per rank (sizes differ by at most one); contiguous,
+  so a temporal window mostly stays in one process;
+* :func:`shard_groups` -- whole groups (e.g. the samples of a scene, for ``record`` or streamed evaluation) per
+  rank, balanced by size (largest first onto the least loaded rank; deterministic);
+* :func:`gather_to_main` -- any picklable object from every rank to rank 0 (``torch.distributed.gather_object``;
+  works with gloo on CPU and nccl on CUDA), ``[obj]`` without a process group;
+* :func:`merge_in_order` -- ``(index, item)`` pairs from all ranks back into index order.
+
+Wiring (evaluation): shard ``range(len(dataset))`` with :func:`shard_indices`, run the model on the ``Subset``,
+collect ``(index, per-sample result)`` pairs (or an accumulator that can be merged), :func:`gather_to_main`, and on
+rank 0 :func:`merge_in_order` then compute the metrics as today.
+"""
+from __future__ import annotations
+
+import os
+from typing import Any, Iterable, Sequence, TypeVar
+
+import torch.distributed as dist
+
+__all__ = ["world", "shard_indices", "shard_groups", "gather_to_main", "merge_in_order"]
+
+T = TypeVar("T")
+
+
+def world() -> tuple[int, int]:
+    """(rank, world size) of this process: from the initialised process group, else torchrun's environment
+    (``RANK`` / ``WORLD_SIZE``), else (0, 1)."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+def _check(rank: int, world_size: int) -> None:
+    if world_size < 1 or not 0 <= rank < world_size:
+        raise ValueError(f"rank {rank} is not in a world of {world_size} process(es)")
+
+
+def shard_indices(n: int, rank: int, world_size: int) -> range:
+    """The contiguous block of ``range(n)`` that ``rank`` processes; the blocks of ranks 0..W-1 tile ``range(n)``
+    in order and their sizes differ by at most one."""
+    _check(rank, world_size)
+    base, extra = divmod(n, world_size)
+    start = rank * base + min(rank, extra)
+    return range(start, start + base + (1 if rank < extra else 0))
+
+
+def shard_groups(sizes: Sequence[int], rank: int, world_size: int) -> list[int]:
+    """Indices of the groups (of the given sizes) that ``rank`` processes, ascending; every group goes to exactly
+    one rank, largest groups first onto the rank with the least work so far (ties: lower group index, lower rank)."""
+    _check(rank, world_size)
+    load = [0] * world_size
+    mine: list[int] = []
+    for g in sorted(range(len(sizes)), key=lambda i: (-sizes[i], i)):
+        r = min(range(world_size), key=lambda k: (load[k], k))
+        load[r] += sizes[g]
+        if r == rank:
+            mine.append(g)
+    return sorted(mine)
+
+
+def gather_to_main(obj: Any) -> list[Any] | None:
+    """``obj`` of every rank, in rank order, on rank 0 (None on the others); ``[obj]`` without a process group."""
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return [obj]
+    out: list[Any] | None = [None] * dist.get_world_size() if dist.get_rank() == 0 else None
+    dist.gather_object(obj, out, dst=0)
+    return out
+
+
+def merge_in_order(parts: Iterable[Iterable[tuple[int, T]]]) -> list[T]:
+    """``(index, item)`` pairs of all ranks -> the items in index order; an index given twice is an error."""
+    pairs = sorted((p for part in parts for p in part), key=lambda p: p[0])
+    for (a, _), (b, _) in zip(pairs, pairs[1:]):
+        if a == b:
+            raise ValueError(f"index {a} was produced by more than one process")
+    return [item for _, item in pairs]
