@@ -312,3 +312,37 @@ def test_depth_debug_panels_are_full_size_with_their_scales():
     assert (body == L.legend_for("expected_depth").bar.colors(np.array([20.0]))[0]).all()
     err = panels["depth_abs_error"][title_h:title_h + h]
     assert (err == L.depth_error_rgb(np.array([[5.0]], np.float32))[0, 0]).all()
+
+
+def test_label_text_and_selection_never_stack():
+    assert L.box_label(9, 0.4567) == "traffic cone 0.46" and L.box_label(0) == "car"
+    # a crowded frame: 30 boxes in a 2.5 m square (diagonal < 4 m), plus two far-apart ones and one beyond 40 m
+    rng = np.random.default_rng(1)
+    cluster = np.concatenate([rng.uniform(9, 11.5, (30, 2)), np.zeros((30, 1))], 1)
+    others = np.array([[0.0, 20.0, 0.0], [-15.0, -5.0, 0.0], [60.0, 0.0, 0.0]])
+    centers = np.concatenate([cluster, others])
+    scores = np.concatenate([rng.uniform(0.3, 0.9, 30), [0.2, 0.1, 0.99]])
+    chosen = L.label_selection(centers, scores, max_labels=8, max_distance_m=40.0, min_separation_m=4.0)
+    assert chosen[0] == int(np.argmax(scores[:30]))  # the best of the cluster first (the 0.99 one is too far)
+    assert len(chosen) == 3 and set(chosen[1:]) == {30, 31}
+    d = np.hypot(*(centers[chosen][:, None, :2] - centers[chosen][None, :, :2]).transpose(2, 0, 1))
+    assert d[~np.eye(len(chosen), dtype=bool)].min() >= 4.0
+    assert len(L.label_selection(centers, scores, max_labels=2)) == 2
+    with pytest.raises(ValueError):
+        L.label_selection(centers, scores[:3])
+
+
+def test_placed_labels_do_not_overlap():
+    anchors = np.array([[50, 50], [52, 51], [120, 50], [5, 5], [300, 300]])
+    sizes = np.array([[40, 12]] * 5)
+    placed = L.place_labels(anchors, sizes, np.array([0.9, 0.8, 0.7, 0.6, 0.5]), (200, 200), max_labels=8)
+    idx = [i for i, _ in placed]
+    assert idx == [0, 2]  # 1 overlaps 0; 3 would start above the picture; 4 is outside
+    (x0, y0, w0, h0), (x1, y1, w1, h1) = placed[0][1], placed[1][1]
+    assert x0 + w0 < x1 or x1 + w1 < x0 or y0 + h0 < y1 or y1 + h1 < y0
+    assert placed[0][1] == (56, 32, 40, 12)
+
+
+def test_legend_panel_html_in_order():
+    html = L.legend_panel_html(["map_diff", BevLayer.DET_HEATMAP])
+    assert html.index('data-key="map_diff"') < html.index('data-key="det_heatmap"')

@@ -685,6 +685,67 @@ def depth_debug_panels(cam, max_depth: float = MAX_DEPTH, max_entropy: float = M
     return out
 
 
+def legend_panel_html(keys: Sequence[str | BevLayer]) -> str:
+    """The HTML of several legends (in ``keys`` order) for one viser ``gui.add_html`` panel; set the handle's
+    ``content`` to a new value when the visible layers change."""
+    return "".join(legend_html(legend_for(k)) for k in keys)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# labels on demand: few, readable, never stacked
+
+
+def box_label(label: int, score: float | None = None) -> str:
+    """``"car 0.82"`` (class name with spaces; the score with 2 decimals when given; GT boxes: no score)."""
+    name = CLASS_NAMES[int(label)] if 0 <= int(label) < len(CLASS_NAMES) else f"class {int(label)}"
+    name = name.replace("_", " ")
+    return name if score is None else f"{name} {float(score):.2f}"
+
+
+def label_selection(centers: np.ndarray, scores: np.ndarray, max_labels: int = 8,
+                    max_distance_m: float | None = 40.0, min_separation_m: float = 4.0) -> np.ndarray:
+    """Which boxes get a label in a 3D view: highest score first among boxes whose centre ``[n, 3]`` (ego frame)
+    lies within ``max_distance_m`` of the ego in ``x, y``, skipping any within ``min_separation_m`` of one already
+    chosen (so labels never pile up), at most ``max_labels``. Returns indices ``[k]`` in choice order."""
+    c = np.asarray(centers, np.float64).reshape(-1, 3)[:, :2]
+    sc = np.asarray(scores, np.float64).reshape(-1)
+    if len(c) != len(sc):
+        raise ValueError(f"{len(c)} centres but {len(sc)} scores")
+    order = np.argsort(-sc, kind="stable")
+    chosen: list[int] = []
+    for i in order:
+        if len(chosen) >= max_labels:
+            break
+        if max_distance_m is not None and np.hypot(*c[i]) > max_distance_m:
+            continue
+        if chosen and np.min(np.hypot(*(c[chosen] - c[i]).T)) < min_separation_m:
+            continue
+        chosen.append(int(i))
+    return np.asarray(chosen, np.int64)
+
+
+def place_labels(anchors: np.ndarray, sizes: np.ndarray, priority: np.ndarray, bounds: tuple[int, int],
+                 max_labels: int = 8, offset: tuple[int, int] = (6, -6)) -> list[tuple[int, tuple[int, int, int, int]]]:
+    """Non-overlapping label rectangles in a picture: anchors ``[n, 2]`` (x, y pixels), text sizes ``[n, 2]``
+    (w, h pixels, padding included), higher ``priority`` first; each label sits at ``anchor + offset`` (its
+    bottom-left corner), inside ``bounds`` (W, H). Returns ``(index, (x, y, w, h))`` of the placed labels."""
+    anchors = np.asarray(anchors, np.float64).reshape(-1, 2)
+    sizes = np.asarray(sizes, np.int64).reshape(-1, 2)
+    placed: list[tuple[int, tuple[int, int, int, int]]] = []
+    W, H = bounds
+    for i in np.argsort(-np.asarray(priority, np.float64).reshape(-1), kind="stable"):
+        if len(placed) >= max_labels:
+            break
+        w, h = int(sizes[i, 0]), int(sizes[i, 1])
+        x, y = int(anchors[i, 0]) + offset[0], int(anchors[i, 1]) + offset[1] - h
+        if x < 0 or y < 0 or x + w >= W or y + h >= H:
+            continue
+        if any(not (x + w < px or px + pw < x or y + h < py or py + ph < y) for _, (px, py, pw, ph) in placed):
+            continue
+        placed.append((int(i), (x, y, w, h)))
+    return placed
+
+
 def legends_for_layers(layers: Mapping[BevLayer, object] | Sequence[BevLayer]) -> list[Legend]:
     """The legends of the BEV layers a frame has (in :func:`all_legends` order)."""
     keys = {(l.value if isinstance(l, BevLayer) else str(l)) for l in layers}

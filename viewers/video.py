@@ -50,6 +50,8 @@ TOPDOWN_BG = (34, 36, 42)
 TOPDOWN_GRID = (70, 74, 84)
 TOPDOWN_TEXT = (200, 204, 212)
 EGO_COLOR = (255, 255, 255)
+HALO = (205, 208, 215)
+"""Outline under predicted footprints in the top-down render."""
 EGO_SIZE_M = (4.6, 1.9)
 """Length and width of the ego marker (metres)."""
 CAMERA_TITLES = {"CAM_FRONT_LEFT": "front left", "CAM_FRONT": "front", "CAM_FRONT_RIGHT": "front right",
@@ -257,31 +259,23 @@ def topdown_render(frame: StudioFrame, pred: Boxes, gt: Boxes | None, size: int,
         for i in range(len(pred)):
             poly = view.px(fp[i]).round().astype(np.int32)
             c = tuple(int(v) for v in cols[i])
-            cv2.polylines(img, [poly], True, c, 2, cv2.LINE_AA)
             front = (fp[i, 1] + fp[i, 2]) / 2.0
+            # a light halo first: dark class colours (traffic cone, pedestrian) stay visible on the dark ground
+            cv2.polylines(img, [poly], True, HALO, 4, cv2.LINE_AA)
+            _line(img, view.px(pred.centers[i, :2]), view.px(front), HALO, 4)
+            cv2.polylines(img, [poly], True, c, 2, cv2.LINE_AA)
             _line(img, view.px(pred.centers[i, :2]), view.px(front), c, 2)
     draw_ego(img, view)
     # labels: highest scores first, skipped where they would overlap a placed one
-    placed: list[tuple[int, int, int, int]] = []
-    from beverse.config import CLASS_NAMES
-    for i in np.argsort(-pred.scores)[: max(0, 4 * max_labels)]:
-        if len(placed) >= max_labels:
-            break
-        name = CLASS_NAMES[int(pred.labels[i])] if 0 <= int(pred.labels[i]) < len(CLASS_NAMES) else "?"
-        s = f"{name.replace('_', ' ')} {pred.scores[i]:.2f}"
-        (tw, th), _ = cv2.getTextSize(s, FONT, 0.4, 1)
-        cx, cy = view.px(pred.centers[i, :2])
-        rect = (int(cx) + 6, int(cy) - th - 6, tw + 6, th + 6)
-        if rect[0] < 0 or rect[1] < 0 or rect[0] + rect[2] >= size or rect[1] + rect[3] >= size:
-            continue
-        if any(not (rect[0] + rect[2] < p[0] or p[0] + p[2] < rect[0] or rect[1] + rect[3] < p[1]
-                    or p[1] + p[3] < rect[1]) for p in placed):
-            continue
-        placed.append(rect)
-        chip = tuple(int(v) for v in class_colors(pred.labels[i:i + 1])[0])
-        cv2.rectangle(img, (rect[0] - 4, rect[1]), (rect[0] + rect[2], rect[1] + rect[3]), (0, 0, 0), -1)
-        cv2.rectangle(img, (rect[0] - 4, rect[1]), (rect[0] - 1, rect[1] + rect[3]), chip, -1)
-        _text(img, s, (rect[0] + 3, rect[1] + th + 2), 0.4, (255, 255, 255))
+    if len(pred):
+        texts = [lg.box_label(int(l), float(sc)) for l, sc in zip(pred.labels, pred.scores)]
+        sizes = np.array([np.add(cv2.getTextSize(t, FONT, 0.4, 1)[0], (6, 6)) for t in texts])
+        for i, (x, y, w, h) in lg.place_labels(view.px(pred.centers[:, :2]), sizes, pred.scores, (size, size),
+                                               max_labels):
+            chip = tuple(int(v) for v in class_colors(pred.labels[i:i + 1])[0])
+            cv2.rectangle(img, (x - 4, y), (x + w, y + h), (0, 0, 0), -1)
+            cv2.rectangle(img, (x - 4, y), (x - 1, y + h), chip, -1)
+            _text(img, texts[i], (x + 3, y + h - 4), 0.4, (255, 255, 255))
     return img
 
 
