@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from beverse.data.depth import feature_cell_pixels
+from beverse.metrics.depth import SceneDepthAccumulator
 from viewers.frame import Boxes, CameraView, LiftedPoints, StudioFrame
-from viewers.worst_frames import (ClassMatches, MatchConfig, RowConfig, camera_depth_error, frame_row,
+from viewers.worst_frames import (ClassMatches, MatchConfig, RowConfig, camera_depth_error, depth_metrics_markdown,
+                                  frame_row, worst_frames_markdown,
                                   higher_is_worse, match_detections, scene_rows, sort_rows, summarize, worst_first)
 
 H, W, DS = 32, 64, 16  # network input 32 x 64, feature grid 2 x 4
@@ -97,3 +99,19 @@ def test_depth_error_image_and_max_depth():
     assert camera_depth_error(camera("CAM_FRONT", 1.0, None)) is None
     row = frame_row(frame(0, Boxes.empty(), None, None, [cam]), config=RowConfig(max_depth=60.0))
     assert row.depth["CAM_FRONT"].count == 0 and math.isnan(row.columns()["depth/abs_rel"])
+
+
+def test_markdown_tables():
+    f0 = frame(0, boxes([[10, 0]], [0]), boxes([[10, 0]], [0]), {"mean": 30.0},
+               [camera("CAM_FRONT", 10.0, 10.0), camera("CAM_BACK", 12.0, 8.0)])
+    f1 = frame(1, Boxes.empty(), boxes([[20, 0]], [0]), {"mean": 5.0}, [camera("CAM_FRONT", 11.0, 10.0)])
+    rows = scene_rows([f0, f1])
+    md = worst_frames_markdown(rows, "map_iou/mean", n=5)
+    lines = md.splitlines()
+    assert lines[0] == "| keyframe | map_iou/mean | det/fn | det/fp | depth/abs_rel | depth/rmse |"
+    assert lines[2].startswith("| 1 | 5 | 1 | 0 |") and lines[3].startswith("| 0 | 30 | 0 | 0 | 0.25 |")
+    scene = SceneDepthAccumulator().extend(r.depth for r in rows).sums
+    body = depth_metrics_markdown(rows[0].depth, scene).splitlines()[2:]
+    # worst camera first; frame columns, then the scene's: CAM_FRONT over both frames = (8 x 0 + 8 x 0.1) / 16
+    assert body[0] == "| CAM_BACK | 0.5 | 4 | 0 | 8 | 0.5 | 4 |"
+    assert body[1] == "| CAM_FRONT | 0 | 0 | 1 | 8 | 0.05 | 0.707 |"

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -250,3 +250,51 @@ def summarize(rows: Sequence[FrameRow]) -> SceneTotals:
             iou.setdefault(k, []).append(float(v))
     return SceneTotals(len(rows), det, dict(acc.metrics()), {k: float(np.mean(v)) for k, v in iou.items()},
                        acc.worst_camera("abs_rel"))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# tables (viser ``gui.add_markdown``, rerun ``rr.TextDocument(..., media_type="text/markdown")``)
+
+DEFAULT_TABLE_COLUMNS: tuple[str, ...] = ("map_iou/mean", "det/fn", "det/fp", "depth/abs_rel", "depth/rmse")
+
+
+def _fmt(v: float) -> str:
+    if math.isnan(v):
+        return "-"
+    return f"{v:.0f}" if abs(v - round(v)) < 1e-9 and abs(v) >= 1 else f"{v:.3g}"
+
+
+def worst_frames_markdown(rows: Sequence[FrameRow], column: str, n: int = 10,
+                          columns: Sequence[str] = DEFAULT_TABLE_COLUMNS) -> str:
+    """A markdown table of the ``n`` worst frames by ``column`` (its column first, then ``columns``; ``-`` = not
+    measured). Each row names the keyframe index, which a viewer turns into a jump."""
+    shown = [column] + [c for c in columns if c != column]
+    lines = ["| keyframe | " + " | ".join(shown) + " |", "|---:|" + "---:|" * len(shown)]
+    for r in worst_first(rows, column)[:n]:
+        cols = r.columns()
+        lines.append(f"| {r.index_in_scene} | " + " | ".join(_fmt(cols.get(c, float("nan"))) for c in shown) + " |")
+    return "\n".join(lines)
+
+
+def depth_metrics_markdown(frame: Mapping[str, DepthErrorSums], scene: Mapping[str, DepthErrorSums] | None = None
+                           ) -> str:
+    """Per-camera depth metrics of a frame (and of the scene so far) as a markdown table, worst AbsRel first."""
+    from beverse.metrics.depth import DepthMetrics
+
+    def metrics(sums: Mapping[str, DepthErrorSums]) -> dict[str, DepthMetrics]:
+        return {c: s.metrics() for c, s in sums.items()}
+
+    fm = metrics(frame)
+    sm = metrics(scene) if scene is not None else {}
+    head = "| camera | AbsRel | RMSE (m) | δ<1.25 | pixels |" + (" scene AbsRel | scene RMSE (m) |" if sm else "")
+    sep = "|---|---:|---:|---:|---:|" + ("---:|---:|" if sm else "")
+    order = sorted(fm, key=lambda c: -fm[c].abs_rel if fm[c].count else float("inf"))
+    lines = [head, sep]
+    for cam in order:
+        m = fm[cam]
+        row = f"| {cam} | {_fmt(m.abs_rel)} | {_fmt(m.rmse)} | {_fmt(m.delta1)} | {m.count} |"
+        if sm:
+            s = sm.get(cam)
+            row += f" {_fmt(s.abs_rel) if s else '-'} | {_fmt(s.rmse) if s else '-'} |"
+        lines.append(row)
+    return "\n".join(lines)
