@@ -28,6 +28,7 @@ DEFAULT_CHECKPOINT = Path("sample_data/checkpoints/nano.pth")
 DEFAULT_PORTS = {"--port": 8000, "--viser-port": 8080, "--rerun-port": 9090, "--rerun-grpc-port": 9876}
 DEFAULT_RECORDINGS_QUOTA_MB = 1024
 EXIT_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+GRACEFUL_SHUTDOWN_S = 10
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -236,8 +237,10 @@ def _serve(args: argparse.Namespace) -> int:
         if studio.links.rerun:
             where = " (no access token: rerun has no access control; on this machine only)" if policy.token else ""
             print(f"  rerun web viewer (live): {studio.links.rerun}{where}", flush=True)
+        # a request still running 10 s after the signal is dropped (its cancellation token fires, so the model
+        # stops at its next stage boundary); a second signal ends at once
         config = uvicorn.Config(create_app(studio, policy=policy), host=args.host, port=options.port,
-                                log_level="warning")
+                                log_level="warning", timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)
         uvicorn.Server(config).run(sockets=[api_socket])
     return 0
 

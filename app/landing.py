@@ -30,7 +30,8 @@ def landing_html(title: str, status: str, scenes: list[SceneSummary], viser_url:
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>{escape(title)}</title>
 <style>body{{font-family:system-ui,sans-serif;margin:2em;max-width:70em}}table{{border-collapse:collapse}}
-td,th{{border:1px solid #ccc;padding:.3em .6em;text-align:left}}.status{{color:#555}}.problem{{color:#a00}}</style></head>
+td,th{{border:1px solid #ccc;padding:.3em .6em;text-align:left}}.status{{color:#555}}
+.problem{{color:#a00}}</style></head>
 <body><h1>{escape(title)}</h1>
 <p class="status">{escape(status)}</p>
 <ul><li>{viser}</li><li>{rerun}</li><li><a href="/docs">API (OpenAPI)</a></li></ul>

@@ -305,7 +305,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-mb", type=cli_args.megabytes, default=1024, help="the server's stage cache budget")
     p.add_argument("--clients", type=cli_args.int_at_least(1, 1000), default=16)
     p.add_argument("--duration", type=cli_args.positive_float, default=60.0, help="seconds of load (a soak: e.g. 600)")
-    p.add_argument("--samples", type=cli_args.positive_int, default=4, help="distinct keyframes requested (more: cache churn)")
+    p.add_argument("--samples", type=cli_args.positive_int, default=4,
+                   help="distinct keyframes requested (more: cache churn)")
     p.add_argument("--grid-choices", type=cli_args.positive_int, default=None,
                    help="alternative task grids used by requests and grid changes (default: all 6)")
     p.add_argument("--seed", type=cli_args.non_negative_int, default=0)

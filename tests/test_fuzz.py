@@ -134,7 +134,7 @@ def _check(report: FuzzReport, served) -> None:
                                             report.failures[:5])
     assert not any(status >= 500 for status in report.statuses())
     operations = {op for op, _, _ in report.calls}
-    assert len(operations) == 12, operations
+    assert len(operations) == 13, operations  # DELETE /api/recordings/{name} is the 13th
     assert report.statuses()[200] > 0 and report.statuses()[422] > 0 and report.statuses()[404] > 0
     _, client, _ = served
     assert_serving(client)
@@ -145,7 +145,7 @@ def _check(report: FuzzReport, served) -> None:
 def test_fuzz_the_openapi_schema(served):
     srv, _, recording = served
     report = fuzz(srv.url, recording, EXAMPLES)
-    assert report.total >= 12 * EXAMPLES
+    assert report.total >= 13 * EXAMPLES
     _check(report, served)
 
 

@@ -288,7 +288,8 @@ def test_busy_default_ports_are_replaced_and_printed(tmp_path):
 
 
 FAKE_RERUN = """#!/bin/sh
-echo "[2026-01-01T00:00:00Z ERROR re_grpc_server] Failed to bind address 127.0.0.1:$4: Address already in use (os error 98)" >&2
+echo "[2026-01-01T00:00:00Z ERROR re_grpc_server] Failed to bind address 127.0.0.1:$4: \
+Address already in use (os error 98)" >&2
 exit 1
 """
 
