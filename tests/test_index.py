@@ -254,3 +254,18 @@ def test_index_matches_the_devkit_on_a_replica_with_sweeps(source, tmp_path):
             d_yaw = info.gt_boxes[i, 6] - (-box.orientation.yaw_pitch_roll[0] - math.pi / 2)
             assert abs((d_yaw + math.pi) % (2 * math.pi) - math.pi) < 1e-9
             np.testing.assert_array_equal(idx.box_velocity(tok), nusc.box_velocity(tok))
+
+
+def _open_and_count(root: str) -> int:
+    return len(open_tables(root, VERSION).annotation_tokens("bbbb-scene-a-s1"))
+
+
+def test_processes_opening_a_fresh_dataroot_at_once_all_succeed(tmp_path):
+    import multiprocessing
+
+    root = build_dataroot(tmp_path / "a", n_a=3, n_b=1)
+    expected = len(NuScenesTables(root, VERSION).annotation_tokens("bbbb-scene-a-s1"))
+    with multiprocessing.get_context("fork").Pool(3) as pool:
+        counts = pool.map(_open_and_count, [str(root)] * 6)
+    assert counts == [expected] * 6 and expected > 0
+    assert not [p for p in (root / VERSION).iterdir() if ".tmp-" in p.name]  # no build folder left behind

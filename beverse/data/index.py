@@ -347,9 +347,17 @@ def build_index(dataroot: str | Path, version: str, out: str | Path, progress: b
                         build_s=round(time.perf_counter() - t0, 3))
         (tmp / ".gitignore").write_text("*\n")
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+        if _index_valid(out, key):  # another process built it meanwhile: keep theirs (it may be open already)
+            shutil.rmtree(tmp, ignore_errors=True)
+            return out
         if out.exists():
-            shutil.rmtree(out)
-        os.rename(tmp, out)
+            shutil.rmtree(out, ignore_errors=True)  # a stale index (processes that mapped it keep their pages)
+        try:
+            os.rename(tmp, out)
+        except OSError:
+            if not _index_valid(out, key):
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -737,7 +745,13 @@ def open_tables(dataroot: str | Path, version: str, *, index: bool | None = None
     if not table_root.is_dir():
         raise DataError(f"missing table directory: {table_root}")
     folder = index_location(dataroot, version, index_dir)
-    key = index_key(table_root)
-    if not _index_valid(folder, key):
-        build_index(dataroot, version, folder, progress=progress)
-    return IndexedTables(dataroot, version, folder)
+    for attempt in range(3):  # another process may replace a stale index between our check and our open
+        key = index_key(table_root)
+        if not _index_valid(folder, key):
+            build_index(dataroot, version, folder, progress=progress)
+        try:
+            return IndexedTables(dataroot, version, folder)
+        except (FileNotFoundError, ValueError):
+            if attempt == 2:
+                raise
+    raise AssertionError("unreachable")
