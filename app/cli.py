@@ -14,6 +14,7 @@ import contextlib
 import signal
 import socket
 import sys
+import threading
 from pathlib import Path
 from typing import Iterator
 
@@ -99,6 +100,9 @@ def _raise(signum: int, _frame: object) -> None:
 def exit_on_signals() -> Iterator[None]:
     """Turn SIGTERM / SIGINT / SIGHUP into :class:`Terminated` in the main thread (while uvicorn runs, it has its
     own handlers; it restores these and re-raises the signal after its graceful shutdown)."""
+    if threading.current_thread() is not threading.main_thread():  # embedded: signals are the host's business
+        yield
+        return
     old = {s: signal.signal(s, _raise) for s in EXIT_SIGNALS}
     try:
         yield

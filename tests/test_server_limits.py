@@ -111,10 +111,10 @@ def test_cached_answers_never_wait_behind_model_work(served, tokens):
 
 
 def test_abandoned_predicts_are_cancelled(served, tokens):
-    """Clients that give up after 0.3 s: their work is dropped from the queue or stopped at the next stage
+    """Clients that give up after 0.1 s: their work is dropped from the queue or stopped at the next stage
     boundary (before the fix all of it ran to the end)."""
     before = _wait_idle(served)
-    replies = asyncio.run(_predicts(served.url, tokens[100:102], timeout=0.3))
+    replies = asyncio.run(_predicts(served.url, tokens[100:102], timeout=0.1))
     assert all(isinstance(r, httpx.TimeoutException) for r in replies), replies
     t0 = time.monotonic()
     after = _wait_idle(served)
@@ -127,7 +127,7 @@ def test_abandoned_predicts_are_cancelled(served, tokens):
 def test_an_abandoned_recording_stops_and_leaves_nothing(served, scenes):
     before = _wait_idle(served)
     with pytest.raises(httpx.TimeoutException):
-        httpx.post(served.url + "/api/recordings", json={"scene": scenes[3]["name"], "start": 10, "stop": 30},
+        httpx.post(served.url + "/api/recordings", json={"scene": scenes[3]["name"], "start": 5, "stop": 40},
                    timeout=1.0)
     after = _wait_idle(served)
     time.sleep(1.0)
