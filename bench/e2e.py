@@ -32,6 +32,7 @@ import torch
 
 from bench.common import emit, machine, peak_rss_mib, table
 from bench.precision import bf16_frame_metrics
+from beverse import cli_args
 from beverse.config import PRESETS, BEVGrid, get_config
 from beverse.info import count_flops
 from beverse.inference.fuse import fuse
@@ -363,8 +364,10 @@ def render_all(res: dict[str, Any]) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="nano", help="comma list of presets: " + ", ".join(PRESETS))
-    p.add_argument("--warmup", type=int, default=None, help="untimed runs first (default 1 for nano, 0 otherwise)")
+    p.add_argument("--config", default="nano", type=cli_args.comma_list_of(*PRESETS),
+                   help="comma list of presets: " + ", ".join(PRESETS))
+    p.add_argument("--warmup", type=cli_args.non_negative_int, default=None,
+                   help="untimed runs first (default 1 for nano, 0 otherwise)")
     p.add_argument("--autocast", default=None, choices=["bfloat16"],
                    help="run under torch.autocast('cpu', dtype) (AMX/AVX512-BF16 CPUs); reports the error vs fp32")
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",

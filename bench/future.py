@@ -32,6 +32,7 @@ from typing import Any
 import torch
 
 from bench.common import emit, machine, peak_rss_mib, reset_peak_rss, rss_mib, table
+from beverse import cli_args
 
 VARIANTS = {
     "iterative_flow": ("iterative_flow", 1),
@@ -148,9 +149,12 @@ def run_variant(variant: str, shape: FutureShape, reps: int, threads: int | None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--shapes", default="nano,tiny-reduced", help="comma list of: " + ", ".join(SHAPES))
-    p.add_argument("--variants", default=",".join(VARIANTS), help="comma list of: " + ", ".join(VARIANTS))
-    p.add_argument("--size", type=int, default=None, help="override the BEV size of every shape")
+    p.add_argument("--shapes", default="nano,tiny-reduced", type=cli_args.comma_list_of(*SHAPES),
+                   help="comma list of: " + ", ".join(SHAPES))
+    p.add_argument("--variants", default=",".join(VARIANTS), type=cli_args.comma_list_of(*VARIANTS),
+                   help="comma list of: " + ", ".join(VARIANTS))
+    p.add_argument("--size", type=cli_args.int_at_least(8, 4096), default=None,
+                   help="override the BEV size of every shape")
     p.add_argument("--mmap-malloc", action="store_true",
                    help="run the workers with MALLOC_MMAP_THRESHOLD_=256KiB so freed blocks leave the RSS at once "
                         "(RSS peak = live-memory peak; times are then not representative)")

@@ -25,6 +25,7 @@ from typing import Any, Callable
 import torch
 
 from bench.common import emit, interleaved, machine, table
+from beverse import cli_args
 from beverse.config import DET_GRID, BEVGrid, ViewTransformerConfig
 from beverse.model.view_transformer import CameraGeometry, TransformerLSS, frustum_to_ego
 from beverse.testing import nuscenes_like_rig
@@ -278,8 +279,9 @@ def render(res: dict[str, Any]) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--shapes", default="tiny,nano", help="comma list of: " + ", ".join(SHAPES))
-    p.add_argument("--frames", type=int, default=1, help="frames pooled per call (Tiny's forward pools 3)")
+    p.add_argument("--shapes", default="tiny,nano", type=cli_args.comma_list_of(*SHAPES),
+                   help="comma list of: " + ", ".join(SHAPES))
+    p.add_argument("--frames", type=cli_args.int_at_least(1, 64), default=1, help="frames pooled per call (Tiny's forward pools 3)")
     p.add_argument("--no-backward", action="store_true")
 
 

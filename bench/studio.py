@@ -27,6 +27,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 from bench.common import emit, machine, peak_rss_mib, table
+from beverse import cli_args
+from beverse.config import PRESETS
 
 TARGETS = {"grid_change_ms": 150.0, "display_toggle_ms": 50.0, "sample_step_ms": 400.0,
            "grid_change_vs_sample_step": 0.35}
@@ -35,7 +37,7 @@ TARGETS = {"grid_change_ms": 150.0, "display_toggle_ms": 50.0, "sample_step_ms":
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from beverse.loading import add_runtime_arguments
 
-    p.add_argument("--config", default="nano", help="model preset (default nano)")
+    p.add_argument("--config", default="nano", type=cli_args.choice_of(*PRESETS), help="model preset (default nano)")
     p.add_argument("--dataroot", type=Path, default=Path("sample_data"))
     p.add_argument("--version", default="v1.0-mini")
     p.add_argument("--checkpoint", type=Path, default=None,

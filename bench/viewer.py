@@ -30,6 +30,8 @@ import numpy as np
 import torch
 
 from bench.common import Timing, emit, machine, print_json, table
+from beverse import cli_args
+from beverse.config import PRESETS
 
 VIEWER_MODULES: dict[str, bool] = {}
 try:
@@ -232,7 +234,7 @@ def bench_rerun(frame: Any, reps: int, live: bool) -> dict[str, Any]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="nano")
+    p.add_argument("--config", default="nano", type=cli_args.choice_of(*PRESETS))
     p.add_argument("--live", action="store_true", help="also stream to a spawned `rerun --serve-web`")
     p.add_argument("--no-viser", action="store_true")
     p.add_argument("--no-rerun", action="store_true")

@@ -205,3 +205,19 @@ def choice_of(*choices: str) -> Callable[[str], str]:
         return text
     parse.__name__ = "choice"
     return parse
+
+
+def comma_list_of(*choices: str) -> Callable[[str], str]:
+    """A comma-separated list of ``choices`` (at least one); the text is returned as given (callers split it)."""
+    def parse(text: str) -> str:
+        items = [t.strip() for t in str(text).split(",") if t.strip()]
+        if not items:
+            raise argparse.ArgumentTypeError("an empty list (expected a comma-separated list of "
+                                             f"{', '.join(choices)})")
+        bad = [t for t in items if t not in choices]
+        if bad:
+            raise argparse.ArgumentTypeError(f"{', '.join(_show(b, 40) for b in bad[:5])} not among "
+                                             f"{', '.join(choices)}")
+        return text
+    parse.__name__ = "list"
+    return parse

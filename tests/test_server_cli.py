@@ -57,7 +57,10 @@ CASES = [
     ("info", "--config", "huge"),
     ("bench", "load --clients", "0"), ("bench", "load --duration", "-1"), ("bench", "load --cache-mb", "0"),
     ("bench", "load --samples", "0"), ("bench", "load --max-queue", "0"), ("bench", "e2e --reps", "0"),
-    ("bench", "pool --threads", "0"), ("bench", "load --save", "{dir}"),
+    ("bench", "pool --threads", "0"), ("bench", "load --save", "{dir}"), ("bench", "e2e --config", "nano,huge"),
+    ("bench", "e2e --warmup", "-1"), ("bench", "future --shapes", "weird"), ("bench", "future --size", "0"),
+    ("bench", "pool --frames", "0"), ("bench", "pool --shapes", ","), ("bench", "viewer --config", "huge"),
+    ("bench", "studio --config", "huge"),
 ]
 
 
