@@ -1,7 +1,7 @@
 """``beverse bench data``: opening a dataroot's tables, side by side in one run, each in its own subprocess.
 
-Measured (wall time of the open and the child's peak RSS from ``resource.getrusage``; ``base_rss_mib`` is the
-child's RSS after its imports, before the open):
+Measured (wall time of the open and the child's peak RSS, ``VmHWM``; ``base_rss_mib`` is the child's RSS after its
+imports, before the open):
 
 * ``index_first``: :func:`beverse.data.index.open_tables` with an empty index folder (build + map);
 * ``index_second``: the same call again (the index exists: memory-mapped);
@@ -62,6 +62,16 @@ def _rss_mib() -> float:
 
 
 def _peak_mib() -> float:
+    """This process's peak RSS: ``VmHWM`` of /proc/self/status (the high-water mark of its own address space).
+
+    ``getrusage(RUSAGE_SELF).ru_maxrss`` is not used for the figure: Linux carries the parent's high-water mark
+    over ``exec`` into the child's (a child of a 460 MB parent reports >= 460 MB), see ``ru_maxrss_mib``."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
@@ -110,7 +120,8 @@ def _child(args: argparse.Namespace) -> dict[str, Any]:
             opened = open_tables(root, version, index=True, index_dir=args.child_index_dir)
             n = opened.manifest["counts"]["sample"]
         out = {"seconds": time.perf_counter() - t0, "samples": n}
-    out.update(base_rss_mib=round(base, 1), peak_rss_mib=round(_peak_mib(), 1), rss_after_mib=round(_rss_mib(), 1))
+    out.update(base_rss_mib=round(base, 1), peak_rss_mib=round(_peak_mib(), 1), rss_after_mib=round(_rss_mib(), 1),
+               ru_maxrss_mib=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1))
     del opened  # measured while the opened tables are alive
     return out
 
