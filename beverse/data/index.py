@@ -34,7 +34,8 @@ Choices:
   the fields the reader uses: unknown fields are skipped in C without creating Python objects, required fields are
   validated while parsing. Big tables are split into their records first (``msgspec.Raw``, zero-copy slices of the
   file bytes) and decoded in chunks, so the build holds the file bytes plus one chunk of records, not the whole
-  object graph. Files msgspec refuses (``NaN`` literals, which Python's ``json`` writes) fall back to the stdlib
+  object graph; the records are not tracked by the cyclic garbage collector (``gc=False``, and collection is off
+  while building). Files msgspec refuses (``NaN`` literals, which Python's ``json`` writes) fall back to the stdlib
   parser with the same checks.
 
 The index lives in ``<dataroot>/<version>/.beverse-index/`` when that folder is writable, else in the user cache
@@ -44,6 +45,7 @@ rebuilds it on the next open. See docs/DATA_INDEX.md.
 """
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import os
@@ -81,7 +83,7 @@ CHUNK_RECORDS = 200_000
 # Typed records (only the fields the reader uses; others are skipped while parsing)
 # ----------------------------------------------------------------------------------------------------------------
 
-class _Sample(msgspec.Struct):
+class _Sample(msgspec.Struct, gc=False):
     token: str
     timestamp: int
     scene_token: str
@@ -89,7 +91,7 @@ class _Sample(msgspec.Struct):
     next: str
 
 
-class _SampleData(msgspec.Struct):
+class _SampleData(msgspec.Struct, gc=False):
     token: str
     sample_token: str
     ego_pose_token: str
@@ -105,14 +107,14 @@ _Vec3 = tuple[float, float, float]
 _Vec4 = tuple[float, float, float, float]
 
 
-class _EgoPose(msgspec.Struct):
+class _EgoPose(msgspec.Struct, gc=False):
     token: str
     translation: _Vec3
     rotation: _Vec4
     timestamp: int
 
 
-class _Annotation(msgspec.Struct):
+class _Annotation(msgspec.Struct, gc=False):
     token: str
     sample_token: str
     instance_token: str
@@ -127,7 +129,7 @@ class _Annotation(msgspec.Struct):
     num_radar_pts: int = 0
 
 
-class _Instance(msgspec.Struct):
+class _Instance(msgspec.Struct, gc=False):
     token: str
     category_token: str
 
@@ -339,6 +341,8 @@ def build_index(dataroot: str | Path, version: str, out: str | Path, progress: b
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     t0 = time.perf_counter()
+    gc_was_enabled = gc.isenabled()
+    gc.disable()  # millions of acyclic records: the cyclic collector would only re-scan them, again and again
     try:
         with tqdm(total=total, unit="B", unit_scale=True, desc=f"index {version}", disable=not show,
                   file=sys.stderr) as bar:
@@ -361,6 +365,9 @@ def build_index(dataroot: str | Path, version: str, out: str | Path, progress: b
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     return out
 
 
