@@ -86,6 +86,7 @@ def test_fuse_builds_fused_modules_once_and_leaves_the_model_alone():
     before = {k: v.clone() for k, v in model.state_dict().items()}
     fused = fuse(model)
     assert isinstance(fused, FusedBEVerse) and type(model) is BEVerse
+    assert fused.trainable_parameters() == model.trainable_parameters() > 0
     head = fused.pts_bbox_head.task_decoders["3dod"]
     assert isinstance(head, FusedCenterHead)
     n_sub = len(head.names)

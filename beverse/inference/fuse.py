@@ -442,6 +442,11 @@ class FusedBEVerse(BEVerse):
     and the viewers see the same dtypes as with the reference model)."""
 
     precision: Precision
+    reference_trainable_parameters: int
+
+    def trainable_parameters(self) -> int:
+        """The source model's count (the fused copy holds folded buffers, not trainable parameters)."""
+        return self.reference_trainable_parameters
 
     def _autocast(self):
         return self.precision.autocast(self.frustum_device())
@@ -527,4 +532,5 @@ def fuse(model: nn.Module, precision: Precision | str = Precision.FP32) -> nn.Mo
     if isinstance(fused, BEVerse):
         fused.__class__ = FusedBEVerse
         fused.precision = precision
+        fused.reference_trainable_parameters = model.trainable_parameters()
     return fused
