@@ -60,7 +60,8 @@ def _wait_idle(served, timeout: float = 300) -> dict:
         time.sleep(0.2)
 
 
-async def _predicts(url: str, tokens: list[str], timeout: float | None = 600) -> list[httpx.Response | Exception]:
+async def _predicts(url: str, tokens: list[str], timeout: float | httpx.Timeout | None = 600
+                    ) -> list[httpx.Response | Exception]:
     async with httpx.AsyncClient(base_url=url, timeout=timeout) as c:
         return await asyncio.gather(*(c.post(f"/api/samples/{t}/predict", json={}) for t in tokens),
                                     return_exceptions=True)
@@ -114,7 +115,8 @@ def test_abandoned_predicts_are_cancelled(served, tokens):
     """Clients that give up after 0.1 s: their work is dropped from the queue or stopped at the next stage
     boundary (before the fix all of it ran to the end)."""
     before = _wait_idle(served)
-    replies = asyncio.run(_predicts(served.url, tokens[100:102], timeout=0.1))
+    # connect and send at leisure, give up 0.1 s into the wait for the answer
+    replies = asyncio.run(_predicts(served.url, tokens[100:102], timeout=httpx.Timeout(30.0, read=0.1)))
     assert all(isinstance(r, httpx.TimeoutException) for r in replies), replies
     t0 = time.monotonic()
     after = _wait_idle(served)
@@ -125,13 +127,18 @@ def test_abandoned_predicts_are_cancelled(served, tokens):
 
 
 def test_an_abandoned_recording_stops_and_leaves_nothing(served, scenes):
+    """A 35-keyframe recording whose client leaves after 1 s stops at its next keyframe (before the fix it ran to
+    the end, 4 s after the client had gone, and was kept)."""
     before = _wait_idle(served)
     with pytest.raises(httpx.TimeoutException):
         httpx.post(served.url + "/api/recordings", json={"scene": scenes[3]["name"], "start": 5, "stop": 40},
-                   timeout=1.0)
-    after = _wait_idle(served)
+                   timeout=httpx.Timeout(30.0, read=1.0))
+    t0 = time.monotonic()
+    while _queue(served)["cancelled"] == before["cancelled"]:  # recordings run on their own pool, not the queue
+        assert time.monotonic() - t0 < 60, ("the recording was not cancelled", served.output[-3000:])
+        time.sleep(0.2)
+    print(f"\nrecording cancelled {time.monotonic() - t0:.2f} s after its client left")
     time.sleep(1.0)
-    assert after["cancelled"] - before["cancelled"] >= 1, (before, after)
     assert httpx.get(served.url + "/api/recordings", timeout=30).json() == []
     assert not list(served.recordings.glob("*.tmp")), list(served.recordings.iterdir())
 
