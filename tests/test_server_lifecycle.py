@@ -334,3 +334,38 @@ def test_the_studio_never_attaches_to_a_rerun_it_did_not_start(tmp_path, monkeyp
         with pytest.raises(rl.RerunStartError, match=f"did not listen on 127.0.0.1:{grpc}"):
             live.start()
     assert live.pid is None  # the stand-in was stopped
+
+
+def test_a_failure_after_rerun_started_still_ends_it(tmp_path, monkeypatch):
+    """Anything that fails once the rerun child runs (here: the API server itself) unwinds the exit stack: the
+    child is stopped before the error propagates."""
+    import argparse
+
+    import uvicorn
+
+    from app import cli
+
+    seen: dict = {}
+
+    def fail(self, sockets=None):
+        seen["rerun"] = []
+        for c in psutil.Process().children(recursive=True):
+            try:
+                if "rerun" in " ".join(c.cmdline()):
+                    seen["rerun"].append(c)
+            except psutil.NoSuchProcess:
+                pass
+        raise RuntimeError("the API server failed to start")
+
+    monkeypatch.setattr(uvicorn.Server, "run", fail)
+    api, web, grpc = free_ports(3)
+    p = argparse.ArgumentParser()
+    cli.add_arguments(p)
+    args = p.parse_args(["--port", str(api), "--no-viser", "--rerun-port", str(web), "--rerun-grpc-port", str(grpc),
+                         "--recordings", str(tmp_path / "rec")])
+    with pytest.raises(RuntimeError, match="failed to start"):
+        cli.main(args)
+    rerun = seen["rerun"]
+    assert rerun, "the rerun child had started"
+    assert not gone(rerun), "the rerun child outlived the failed start"
+    assert not port_listens(web) and not port_listens(grpc) and not port_listens(api)
