@@ -124,3 +124,18 @@ def test_load_model_bad_checkpoint_and_preset(tmp_path):
         load_model("nano", wrong, device="cpu")
     with pytest.raises(KeyError):
         load_model("no-such-preset", None, device="cpu")
+
+
+def test_load_model_fuses_for_the_precision(tmp_path):
+    from beverse.inference.fuse import FusedBEVerse
+
+    torch.manual_seed(0)
+    src = BEVerse(get_config("nano")).eval()
+    path = tmp_path / "nano.pth"
+    save_checkpoint(src, path)
+    loaded = load_model("nano", path, device="cpu", precision="bf16")  # fuse=True is the default
+    assert isinstance(loaded.model, FusedBEVerse) and not loaded.model.training
+    assert loaded.precision is Precision.BF16 and loaded.model.precision is Precision.BF16
+    assert loaded.model.trainable_parameters() == src.trainable_parameters()
+    with pytest.raises(ValueError, match="fp16 needs a CUDA device"):
+        load_model("nano", path, device="cpu", precision="fp16")
