@@ -269,3 +269,19 @@ def test_processes_opening_a_fresh_dataroot_at_once_all_succeed(tmp_path):
         counts = pool.map(_open_and_count, [str(root)] * 6)
     assert counts == [expected] * 6 and expected > 0
     assert not [p for p in (root / VERSION).iterdir() if ".tmp-" in p.name]  # no build folder left behind
+
+
+def test_bench_data_reports_the_opens_side_by_side(tmp_path):
+    import subprocess
+
+    root = build_dataroot(tmp_path / "a", n_a=3, n_b=1)
+    proc = subprocess.run([sys.executable, "-m", "beverse", "bench", "data", "--dataroot", str(root), "--version",
+                           VERSION, "--skip", "devkit,loader", "--map-poses", "2", "--map-tiles", "2", "--json"],
+                          capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout)
+    for mode in ("index_first", "index_second", "dataset", "plain"):
+        assert res[mode]["samples"] == 4 and res[mode]["seconds"] > 0, mode
+        assert res[mode]["peak_rss_mib"] >= res[mode]["base_rss_mib"] > 0, mode
+    assert res["index_bytes"] > 0 and res["map"]["tiled_map"]["nodes"] == 4 * res["map"]["sample_map"]["nodes"]
+    assert not (root / VERSION / INDEX_DIRNAME).exists()  # the bench builds its index in a scratch folder

@@ -160,25 +160,28 @@ def drivable_mask(world: World, res: float = 0.1) -> np.ndarray:
 # dataset
 
 
-_TOKEN = re.compile(r'"([0-9a-f]{32})"')
+_JSON_STRING = re.compile(r'"([^"\\]*)"')
 
 
 def tile_expansion(data: dict, nx: int, ny: int) -> dict:
     """An ``nx`` x ``ny`` tiling of a map expansion (for real-size map benchmarks and tests).
 
-    Tile (i, j) is the map shifted by (i, j) x ``canvas_edge`` metres, every 32-hex token in it replaced by
-    ``md5("<i>,<j>:<token>")`` (so references stay consistent within a tile); the canvas grows accordingly.
+    Tile (i, j) is the map shifted by (i, j) x ``canvas_edge`` metres, every record token (and every reference to
+    one) replaced by ``md5("<i>,<j>:<token>")``, so references stay consistent within a tile; the canvas grows.
     """
     if nx < 1 or ny < 1:
         raise ValueError("need nx, ny >= 1")
     w, h = (float(v) for v in data["canvas_edge"])
-    text = json.dumps({k: v for k, v in data.items() if k not in ("version", "canvas_edge")})
+    body = {k: v for k, v in data.items() if k not in ("version", "canvas_edge")}
+    tokens = {r["token"] for v in body.values() if isinstance(v, list) for r in v if isinstance(r, dict) and "token" in r}
+    text = json.dumps(body)
     out: dict = {"version": data["version"], "canvas_edge": [w * nx, h * ny]}
     for i in range(nx):
         for j in range(ny):
             tag = f"{i},{j}:"
-            tile = json.loads(_TOKEN.sub(lambda mt: '"' + hashlib.md5((tag + mt.group(1)).encode()).hexdigest() + '"',
-                                         text))
+            tile = json.loads(_JSON_STRING.sub(
+                lambda mt: ('"' + hashlib.md5((tag + mt.group(1)).encode()).hexdigest() + '"'
+                            if mt.group(1) in tokens else mt.group(0)), text))
             for n in tile["node"]:
                 n["x"], n["y"] = n["x"] + i * w, n["y"] + j * h
             for arcs in tile["arcline_path_3"].values():
