@@ -148,20 +148,23 @@ def test_bev_texture_orientation_in_the_browser(tab_view):
     bev[7:10, 0:4] = (0, 255, 255)  # +y (left), -x (behind): cyan
     handle = view.client.scene.add_image("/test/orientation", bev, render_width=20.0, render_height=10.0,
                                          format="png", position=(0.0, 0.0, 80.0))
-    time.sleep(3.0)  # the browser decodes the texture asynchronously
-    try:
-        # OpenCV camera looking down: image up = +x (forward), image right = -y (the ego's right)
-        rot = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-        from viewers.geometry3d import matrix_to_wxyz
+    from viewers.geometry3d import matrix_to_wxyz
 
-        img = view.client.get_render(200, 200, wxyz=tuple(float(v) for v in matrix_to_wxyz(rot)),
-                                     position=(0.0, 0.0, 100.0), fov=float(2 * np.arctan(13 / 20)),
-                                     transport_format="png", timeout=120)[..., :3]
+    # OpenCV camera looking down: image up = +x (forward), image right = -y (the ego's right)
+    rot = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    try:
+        for _ in range(10):  # the browser decodes the texture asynchronously (slow on a loaded machine)
+            time.sleep(3.0)
+            img = view.client.get_render(200, 200, wxyz=tuple(float(v) for v in matrix_to_wxyz(rot)),
+                                         position=(0.0, 0.0, 100.0), fov=float(2 * np.arctan(13 / 20)),
+                                         transport_format="png", timeout=120)[..., :3]
+            i = img.astype(np.int32)
+            red = np.argwhere((i[..., 0] > 180) & (i[..., 2] > 180) & (i[..., 1] < 90))  # magenta
+            green = np.argwhere((i[..., 1] > 180) & (i[..., 2] > 180) & (i[..., 0] < 90))  # cyan
+            if len(red) > 20 and len(green) > 20:
+                break
     finally:
         handle.remove()
-    i = img.astype(np.int32)
-    red = np.argwhere((i[..., 0] > 180) & (i[..., 2] > 180) & (i[..., 1] < 90))  # magenta
-    green = np.argwhere((i[..., 1] > 180) & (i[..., 2] > 180) & (i[..., 0] < 90))  # cyan
     assert len(red) > 20 and len(green) > 20
     assert red[:, 0].mean() < 100 and red[:, 1].mean() > 100, "front-right marker at the top right"
     assert green[:, 0].mean() > 100 and green[:, 1].mean() < 100, "rear-left marker at the bottom left"

@@ -108,6 +108,8 @@ class ClientView:
         self._stats_key: tuple | None = None
         self._published: tuple | None = None
         self.sent_at = 0.0  # perf_counter when the last update was flushed to the browser
+        self.changed_at = 0.0  # perf_counter of the first GUI change the last update handled
+        self._pending_since: float | None = None
         self.last_sent: list[str] = []  # node groups whose content the last update sent
         self.c = ClientControls()
         self._image_size = (0, 0)
@@ -212,6 +214,8 @@ class ClientView:
 
     def _mark(self, predict: bool = False, probe: bool = False) -> None:
         with self._lock:
+            if self._pending_since is None:
+                self._pending_since = time.perf_counter()
             self._need_predict |= predict
             self._need_probe |= probe
             self._need_redraw = True
@@ -332,6 +336,9 @@ class ClientView:
             with self._lock:
                 predict, probe, redraw = self._need_predict, self._need_probe, self._need_redraw
                 self._need_predict = self._need_probe = self._need_redraw = False
+                since, self._pending_since = self._pending_since, None
+            if since is not None:
+                self.changed_at = since
             try:
                 self._refresh(predict or self.frame is None, probe, redraw)
                 self.refreshes += 1
