@@ -381,8 +381,7 @@ def test_generate_command(tmp_path: Path) -> None:
     names = {r["filename"] for r in json.loads((out / VERSION / "sample_data.json").read_text())}
     on_disk = {str(p.relative_to(out)) for p in (out / "samples").rglob("*") if p.is_file()}
     assert on_disk == names | {"samples/CAM_FRONT/stale.jpg"}  # the seed-5 files were removed
-    with pytest.raises(SystemExit):
-        cli_main(["generate", "--out", str(out), "--image-size", "wide"])
+    assert cli_main(["generate", "--out", str(out), "--image-size", "wide"]) == 2  # argparse's usage error
 
 
 def test_scene_has_all_classes_and_agents_stay_on_their_surfaces() -> None:
