@@ -184,7 +184,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                                  round(trained["motion"].xbound[2] + 0.5, 2))),
             ("map x range", lambda: setattr(c.grids["map"].x, "value", (map_x[0], map_x[1]))),
             ("3dod y range", lambda: setattr(c.grids["3dod"].y, "value", (det_y[0], det_y[1]))),
-        ]
+            ("motion cell size", lambda: setattr(c.grids["motion"].step, "value",
+                                                 round(trained["motion"].xbound[2], 2))),
+        ]  # every move changes a value and the sequence ends where it started (the next round repeats it)
         toggles = [
             ("det heatmap on", lambda: setattr(c.overlays[_overlay("DET_HEATMAP")], "value", True)),
             ("map shows gt", lambda: setattr(c.map_mode, "value", "gt")),

@@ -53,12 +53,13 @@ def grpc_recordings(grpc_url: str) -> OpenRecording:
 
 def memory_recordings(store: dict[tuple[str, str], Any] | None = None) -> OpenRecording:
     """In-memory recordings (benchmark, tests); ``store`` receives each one's ``MemoryRecording`` by (client,
-    scene)."""
+    scene). The sinks are kept alive (a dropped ``MemoryRecording`` makes rerun drop the data instead of storing
+    it, which would skip part of the work being measured)."""
+    sinks: dict[tuple[str, str], Any] = store if store is not None else {}
+
     def open_recording(client: str, scene: str) -> rr.RecordingStream:
         rec = _new_stream(client, scene)
-        memory = rec.memory_recording()
-        if store is not None:
-            store[(client, scene)] = memory
+        sinks[(client, scene)] = rec.memory_recording()
         return rec
     return open_recording
 
