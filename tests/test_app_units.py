@@ -162,5 +162,9 @@ def test_serve_allow_remote_warns_and_a_missing_dataroot_is_an_error(tmp_path, c
 
 def test_serve_defaults():
     args = _serve_args()
-    assert (args.host, args.port, args.viser_port, args.rerun_port) == ("127.0.0.1", 8000, 8080, 9090)
+    # no explicit port: the default one, or a free one printed when it is busy (app.cli.DEFAULT_PORTS)
+    from app.cli import DEFAULT_PORTS
+
+    assert args.host == "127.0.0.1" and (args.port, args.viser_port, args.rerun_port) == (None, None, None)
+    assert (DEFAULT_PORTS["--port"], DEFAULT_PORTS["--viser-port"], DEFAULT_PORTS["--rerun-port"]) == (8000, 8080, 9090)
     assert str(args.dataroot) == "sample_data" and args.config == "nano" and not args.allow_remote
