@@ -24,6 +24,7 @@ import argparse
 import ast
 import contextlib
 import statistics
+import sys
 import time
 from dataclasses import replace
 from typing import Any
@@ -35,6 +36,7 @@ from bench.precision import bf16_frame_metrics
 from beverse import cli_args
 from beverse.config import PRESETS, BEVGrid, get_config
 from beverse.info import count_flops
+from beverse.loading import DeviceError, resolve_device
 from beverse.inference.fuse import fuse
 from beverse.model.beverse import BEVerse, StageOutputs
 from beverse.streaming import CALIBRATION_KEYS, Kind, StreamingForward
@@ -49,6 +51,14 @@ except ImportError:  # pragma: no cover
     HAVE_POSTPROCESS = False
 
 GOALS = {"frame_s": 0.5, "streaming_speedup": 2.5, "redecode_fraction": 0.10}
+_CUDA = torch.cuda.is_available()
+
+
+def now() -> float:
+    """``time.perf_counter()`` after the GPU's queued work has finished (CUDA kernels run asynchronously)."""
+    if _CUDA and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+    return time.perf_counter()
 
 
 def shifted_grid(grid: BEVGrid, cells: int = 5) -> BEVGrid:
@@ -80,17 +90,17 @@ def postprocess(model: BEVerse, outputs: dict[str, Any]) -> dict[str, float]:
         return times
     cfg = model.cfg.head
     if "3dod" in outputs:
-        t0 = time.perf_counter()
+        t0 = now()
         decode_detections(outputs["3dod"], cfg.det)
-        times["3dod_postprocess"] = time.perf_counter() - t0
+        times["3dod_postprocess"] = now() - t0
     if "map" in outputs:
-        t0 = time.perf_counter()
+        t0 = now()
         semantic_indices(outputs["map"])
-        times["map_postprocess"] = time.perf_counter() - t0
+        times["map_postprocess"] = now() - t0
     if "motion" in outputs:
-        t0 = time.perf_counter()
+        t0 = now()
         motion_postprocess(outputs["motion"])
-        times["motion_postprocess"] = time.perf_counter() - t0
+        times["motion_postprocess"] = now() - t0
     return times
 
 
@@ -119,9 +129,9 @@ def redecode(model: BEVerse, base: StageOutputs, task: str, grid: BEVGrid) -> tu
     """Re-run one task on ``grid`` from the cached present BEV / shared feature; returns (seconds, outputs)."""
     out = StageOutputs(present_bev=base.present_bev, shared_feature=base.shared_feature,
                        task_features=dict(base.task_features), outputs=dict(base.outputs), grids=dict(base.grids))
-    t0 = time.perf_counter()
+    t0 = now()
     model.decode(out, grids={task: grid}, tasks=(task,))
-    return time.perf_counter() - t0, out
+    return now() - t0, out
 
 
 def redecode_times(model: BEVerse, base: StageOutputs, task: str, grid: BEVGrid, reps: int, warmup: int
@@ -161,10 +171,10 @@ def reference_run(model: BEVerse, batch: dict[str, Any], fused_stream: StageOutp
     stages: list[dict[str, float]] = []
     past = fused_stream.bev_frames[:, :-1]
     for i in range(warmup + reps):
-        t0 = time.perf_counter()
+        t0 = now()
         out = streaming_forward(model, batch, past)
         if i >= warmup:
-            times.append(time.perf_counter() - t0)
+            times.append(now() - t0)
             stages.append(dict(out.timings))
     redec = {task: _stats(redecode_times(model, out, task, shifted_grid(grids[task]), reps, warmup))
              for task in model.cfg.head.tasks}
@@ -213,12 +223,12 @@ def quick_config(name: str):
 
 
 def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast: str | None = None,
-               overrides: list[str] | None = None) -> dict[str, Any]:
+               overrides: list[str] | None = None, device: torch.device = torch.device("cpu")) -> dict[str, Any]:
     cfg = apply_overrides(quick_config(name) if quick else get_config(name), overrides or [])
     torch.manual_seed(0)
-    reference_model = BEVerse(cfg).eval()
+    reference_model = BEVerse(cfg).eval().to(device)
     model = fuse(reference_model)  # the pooling runs in fp32 under autocast (beverse.model.view_transformer)
-    batch = random_batch(cfg)
+    batch = random_batch(cfg, device=device)
     if quick:  # smoke test: one rep of a randomly initialised preset, no warm-up
         warmup = 0
     full_t: list[dict[str, float]] = []
@@ -229,13 +239,13 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast:
     amp = (torch.autocast("cpu", dtype=getattr(torch, autocast)) if autocast else contextlib.nullcontext())
     with torch.inference_mode(), amp:
         for i in range(warmup + reps):
-            t0 = time.perf_counter()
+            t0 = now()
             full = model(batch)
-            dt_full = time.perf_counter() - t0
+            dt_full = now() - t0
             past = full.bev_frames[:, :-1].clone()  # the cache the studio would hold for the past frames
-            t0 = time.perf_counter()
+            t0 = now()
             stream = streaming_forward(model, batch, past)
-            dt_stream = time.perf_counter() - t0
+            dt_stream = now() - t0
             if ref is None:
                 ref = full
             if i >= warmup:
@@ -255,7 +265,7 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast:
 
         reference = None if autocast else reference_run(reference_model, batch, stream, reps, warmup, grids)
         past = ref.bev_frames[:, :-1]  # fused bf16 vs fp32 streaming frames (bench.precision)
-        bf16 = {} if autocast else bf16_frame_metrics(reference_model, lambda m: streaming_forward(m, batch, past),
+        bf16 = {} if autocast or device.type != "cpu" else bf16_frame_metrics(reference_model, lambda m: streaming_forward(m, batch, past),
                                                       reps, warmup)
 
     autocast_check = None
@@ -278,7 +288,7 @@ def run_preset(name: str, reps: int, warmup: int, quick: bool = False, autocast:
     redec_stats = {t: _stats(v) for t, v in redec.items()}
     slowest = max(redec_stats, key=lambda t: redec_stats[t]["median"])
     res = {
-        "config": cfg.name, "reps": reps, "warmup": warmup, "images_recompute_all": s * 6, "images_streaming": 6,
+        "config": cfg.name, "device": str(device), "reps": reps, "warmup": warmup, "images_recompute_all": s * 6, "images_streaming": 6,
         "stages": per_stage,
         "recompute_all_s": full_stats, "streaming_s": frame,
         "postprocess_s": {"recompute_all": sum(per_stage[k]["recompute_all"]["median"] for k in post_keys),
@@ -368,6 +378,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma list of presets: " + ", ".join(PRESETS))
     p.add_argument("--warmup", type=cli_args.non_negative_int, default=None,
                    help="untimed runs first (default 1 for nano, 0 otherwise)")
+    p.add_argument("--device", default="cpu", type=cli_args.choice_of("auto", "cpu", "cuda"),
+                   help="where the model and inputs live (auto: cuda when available); times wait for the GPU")
     p.add_argument("--autocast", default=None, choices=["bfloat16"],
                    help="run under torch.autocast('cpu', dtype) (AMX/AVX512-BF16 CPUs); reports the error vs fp32")
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
@@ -376,13 +388,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     names = [c for c in args.config.split(",") if c]
+    try:
+        device = resolve_device(args.device)
+    except DeviceError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     results = []
     for name in names:
         heavy = not name.startswith("nano")
         reps = 1 if args.quick else (args.reps or (1 if heavy else 5))
         warmup = args.warmup if args.warmup is not None else (0 if heavy else 1)
         results.append(run_preset(name, reps, warmup, quick=args.quick, autocast=args.autocast,
-                                  overrides=args.set))
+                                  overrides=args.set, device=device))
     head = results[0]
     res = {"bench": "e2e", "quick": bool(args.quick), "machine": machine(), "results": results,
            "config": head["config"], "frame_s": head["frame_s"], "streaming_speedup": head["streaming_speedup"],

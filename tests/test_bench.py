@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -59,8 +60,9 @@ def test_bench_future_quick():
 
 
 def test_bench_e2e_quick():
-    res = run_bench("e2e", "--config", "nano")
+    res = run_bench("e2e", "--config", "nano", "--device", "auto")
     assert res["bench"] == "e2e"
+    assert res["results"][0]["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
     for key in ("frame_s", "streaming_speedup", "redecode_fraction", "goals"):
         assert key in res
     r = res["results"][0]
@@ -78,6 +80,14 @@ def test_bench_e2e_quick():
     assert ref["streaming_s"]["median"] > 0 and set(ref["redecode_s"]) == {"map", "3dod", "motion"}
     assert ref["max_abs_diff_vs_fused"]["present_bev"] < 1e-4 and ref["max_abs_diff_vs_fused"]["outputs"] < 1e-4
     assert ref["max_abs_outputs"] > 0
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_bench_e2e_cuda_without_cuda_is_one_error_line():
+    proc = subprocess.run([sys.executable, "-m", "beverse", "bench", "e2e", "--quick", "--device", "cuda"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().startswith("error: --device cuda") and "CUDA is not available" in proc.stderr
 
 
 def test_bench_viewer_quick():

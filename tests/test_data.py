@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -717,3 +718,40 @@ def test_map_vectors_through_the_spatial_index_equal_clipping_every_record(tmp_p
             np.testing.assert_array_equal(a.points, b.points)
         n_vectors += len(fast)
     assert n_vectors > 100  # the poses see dividers, crossings and boundaries, not empty patches
+
+
+def test_eval_items_reuse_decoded_past_images(dataroot, monkeypatch):
+    """Evaluation mode: the next keyframe decodes only its 6 new images (the past frames' come from the decoded-image
+    cache), the item equals a fresh dataset's, and an image edited on disk is decoded again."""
+    import beverse.data.dataset as dataset_module
+
+    calls: list[Path] = []
+    real = dataset_module.load_image
+
+    def counting(path):
+        calls.append(Path(path))
+        return real(path)
+
+    monkeypatch.setattr(dataset_module, "load_image", counting)
+    ds = BEVerseDataset(dataroot, VERSION, small_config(), split=None, train=False)
+    idx = ds.index_of("bbbb-scene-a-s0") + 2  # mid-scene: 3 distinct frames
+    ds[idx]
+    assert len(calls) == 18
+    calls.clear()
+    nxt = ds[idx + 1]
+    assert len(calls) == 6 and set(calls) == {Path(p) for p in nxt["meta"]["image_paths"][-1].values()}
+    fresh = BEVerseDataset(dataroot, VERSION, small_config(), split=None, train=False)[idx + 1]
+    for key in ("imgs", "post_rots", "post_trans", "rots", "trans", "intrins"):
+        torch.testing.assert_close(nxt[key], fresh[key], rtol=0, atol=0)
+    edited = Path(nxt["meta"]["image_paths"][0]["CAM_FRONT"])
+    st = edited.stat()
+    os.utime(edited, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
+    calls.clear()
+    ds[idx + 1]
+    assert calls == [edited]
+    train_ds = BEVerseDataset(dataroot, VERSION, small_config(), split=None, train=True)
+    calls.clear()
+    train_ds.load_sample("bbbb-scene-a-s3")  # training augments afresh every time: nothing is cached
+    n_first = len(calls)
+    train_ds.load_sample("bbbb-scene-a-s3")
+    assert n_first >= 18 and len(calls) - n_first >= 18

@@ -52,6 +52,9 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 EMPTY_GT_RETRIES = 20
 INFO_CACHE = 256
+IMAGE_CACHE = 48
+"""Decoded network-input images kept per process in evaluation mode (LRU; two samples' 3-frame windows of 6
+cameras are 36): the next keyframe of a scene re-uses its past frames' images instead of decoding all 18 again."""
 """Sample infos kept per process (a bounded LRU: a loader worker's memory does not grow over an epoch)."""
 _MEAN_255 = torch.tensor(IMAGENET_MEAN) * 255.0
 _INV_STD_255 = 1.0 / (torch.tensor(IMAGENET_STD) * 255.0)
@@ -118,6 +121,8 @@ class BEVerseDataset(torch.utils.data.Dataset):
         self._rng_pid: int | None = None
         self._rng: np.random.Generator | None = None
         self._infos: OrderedDict[str, SampleInfo] = OrderedDict()  # LRU, INFO_CACHE entries per process
+        # evaluation only (its augmentation is a function of the image size): (path, mtime, size) -> (tensor, aug)
+        self._decoded: OrderedDict[tuple[str, int, int], tuple[torch.Tensor, Any]] = OrderedDict()
         self._warned_resize = False
 
         scene_tokens = self.tables.scenes_of_split(split)
@@ -245,12 +250,16 @@ class BEVerseDataset(torch.utils.data.Dataset):
                 ci_info = info.cams[cam]
                 if ci_info.data_path in done:  # a substituted past frame: same image, same augmentation
                     imgs[si, ci] = done[ci_info.data_path]
+                elif (hit := self._decoded_image(ci_info.data_path)) is not None:
+                    augs.setdefault(cam, hit[1])
+                    imgs[si, ci] = done[ci_info.data_path] = hit[0]
                 else:
                     img = load_image(ci_info.data_path)
                     if cam not in augs:  # one augmentation per camera, shared by all frames
                         self._check_resize(img.size)
                         augs[cam] = sample_image_aug(img.size, (fh, fw), self.resize_lim, rng, self.train)
                     imgs[si, ci] = done[ci_info.data_path] = _to_tensor(apply_image_aug(img, augs[cam]))
+                    self._keep_decoded(ci_info.data_path, done[ci_info.data_path], augs[cam])
                 post_rots[si, ci], post_trans[si, ci] = image_aug_matrices(augs[cam])
                 intrins[si, ci] = torch.from_numpy(ci_info.intrinsic).to(torch.float32)
                 r = l2e_r @ ci_info.sensor2lidar_rotation
@@ -262,6 +271,33 @@ class BEVerseDataset(torch.utils.data.Dataset):
         rots, trans = augment_extrinsics(rots, trans, torch.from_numpy(bev_matrix).to(torch.float32))
         return ({"imgs": imgs, "rots": rots, "trans": trans, "intrins": intrins, "post_rots": post_rots,
                  "post_trans": post_trans}, paths, depth_paths)
+
+    @staticmethod
+    def _image_key(path: Path) -> tuple[str, int, int] | None:
+        try:
+            st = os.stat(path)
+        except OSError:
+            return None  # missing: load_image raises the DataError naming it
+        return str(path), st.st_mtime_ns, st.st_size
+
+    def _decoded_image(self, path: Path) -> tuple[torch.Tensor, Any] | None:
+        """The cached network-input tensor and augmentation of ``path`` (evaluation mode, file unchanged)."""
+        if self.train:
+            return None
+        key = self._image_key(path)
+        hit = None if key is None else self._decoded.get(key)
+        if hit is not None:
+            self._decoded.move_to_end(key)
+        return hit
+
+    def _keep_decoded(self, path: Path, tensor: torch.Tensor, aug: Any) -> None:
+        if self.train:
+            return
+        key = self._image_key(path)
+        if key is not None:
+            self._decoded[key] = (tensor, aug)
+            if len(self._decoded) > IMAGE_CACHE:
+                self._decoded.popitem(last=False)
 
     def _depth_targets(self, paths: dict[str, str | None], post_rots: torch.Tensor, post_trans: torch.Tensor
                        ) -> torch.Tensor:
