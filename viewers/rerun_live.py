@@ -175,7 +175,6 @@ class RerunLive:
         try:
             _wait_port(self.host, self.grpc_port, STARTUP_TIMEOUT_S, self._proc, self._output)
             _wait_port(self.host, self.web_port, STARTUP_TIMEOUT_S, self._proc, self._output)
-            self._connect()
         except BaseException:
             self.stop()
             raise
@@ -196,10 +195,14 @@ class RerunLive:
         log_static(self._rec)
 
     def log(self, frame: StudioFrame) -> None:
-        """Stream one keyframe (thread-safe)."""
+        """Stream one keyframe into this object's own recording (thread-safe), connected on first use: the studio
+        streams per-client recordings (``viewers.rerun_stream``) and never calls this, so its viewer shows no
+        extra empty recording."""
         with self._lock:
-            if self._rec is None:
+            if self._proc is None:
                 return
+            if self._rec is None:
+                self._connect()
             log_frame(self._rec, frame, self.score_threshold)
             self._rec.flush()
             self.frames_logged += 1
