@@ -20,11 +20,16 @@ rank 0 :func:`merge_in_order` then compute the metrics as today.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from typing import Any, Iterable, Sequence, TypeVar
 
+import torch
 import torch.distributed as dist
 
-__all__ = ["world", "shard_indices", "shard_groups", "gather_to_main", "merge_in_order"]
+from beverse.loading import resolve_device
+
+__all__ = ["world", "shard_indices", "shard_groups", "gather_to_main", "merge_in_order", "DistInfo",
+           "launched_by_torchrun", "setup_distributed", "teardown_distributed"]
 
 T = TypeVar("T")
 
@@ -81,3 +86,51 @@ def merge_in_order(parts: Iterable[Iterable[tuple[int, T]]]) -> list[T]:
         if a == b:
             raise ValueError(f"index {a} was produced by more than one process")
     return [item for _, item in pairs]
+
+
+# Process placement under torchrun (training and evaluation)
+@dataclass(frozen=True)
+class DistInfo:
+    """Process placement: ``rank`` of ``world_size`` processes, ``device`` of this process."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def launched_by_torchrun() -> bool:
+    """True when the environment of ``torchrun`` is present (RANK and WORLD_SIZE)."""
+    return "RANK" in os.environ and "WORLD_SIZE" in os.environ
+
+
+def setup_distributed(device: str | torch.device = "auto") -> DistInfo:
+    """Initialise torch.distributed when launched by torchrun (gloo on CPU, nccl on CUDA); pick the device
+    (``device`` as :func:`beverse.loading.resolve_device`; under torchrun CUDA rank ``LOCAL_RANK`` unless ``cpu``)."""
+    chosen = resolve_device(device)
+    cuda = chosen.type == "cuda"
+    if not launched_by_torchrun():
+        return DistInfo(device=chosen)
+    rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    local_rank = int(os.environ.get("LOCAL_RANK", rank))
+    if cuda:
+        torch.cuda.set_device(local_rank)
+        device = torch.device("cuda", local_rank)
+    else:
+        device = torch.device("cpu")
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if cuda else "gloo")
+    return DistInfo(rank, world, local_rank, device)
+
+
+def teardown_distributed() -> None:
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()

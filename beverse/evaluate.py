@@ -40,6 +40,7 @@ from beverse.config import PRESETS, BEVerseConfig, get_config
 from beverse.data.dataset import BEVerseDataset
 from beverse.data.motion_labels import aligned_motion_labels
 from beverse.data.versions import resolve_version
+from beverse.distributed import gather_to_main, setup_distributed, shard_indices, teardown_distributed, world
 from beverse.loading import add_runtime_arguments, load_model
 from beverse.metrics.detection import evaluate_nuscenes_detection, write_submission
 from beverse.metrics.map_iou import MapIoU
@@ -145,6 +146,16 @@ class EvalAccumulator:
         self.motion.update(seg, gt[MOTION_SEGMENTATION], inst, gt[MOTION_INSTANCE], sample_valid=valid)
         self.motion_samples += int(valid.sum())
 
+    def merge(self, other: "EvalAccumulator") -> None:
+        """Add another process's shard (``torchrun``): disjoint samples, so every count and sum simply adds."""
+        self.results.update(other.results)
+        self.motion_samples += other.motion_samples
+        self.map_samples += other.map_samples
+        if self.map_iou is not None and other.map_iou is not None:
+            self.map_iou.merge(other.map_iou)
+        if self.motion is not None and other.motion is not None:
+            self.motion.merge(other.motion)
+
     def null_reasons(self) -> dict[str, str]:
         """Why the map / motion metrics are null (task absent, or nothing evaluated)."""
         out = {}
@@ -243,10 +254,16 @@ def evaluate(cfg: BEVerseConfig, model: nn.Module, dataset: Dataset, out_dir: st
              collate_fn: Callable[[list[Any]], Any] | None = None, batch_size: int = 1, workers: int = 0,
              limit: int | None = None, verbose: bool = True) -> dict[str, dict[str, float | None]]:
     """Run ``model`` over ``dataset`` (first ``limit`` samples), write ``results_nusc.json`` and ``metrics.json``
-    into ``out_dir`` and return the metrics dict (see the module docstring)."""
+    into ``out_dir`` and return the metrics dict (see the module docstring).
+
+    Under ``torchrun`` (an initialised process group of W processes) each process evaluates its contiguous shard
+    (:func:`beverse.distributed.shard_indices`), the accumulators are gathered and merged on rank 0, which alone
+    writes the files and returns the metrics (the other ranks return ``{}``): the same numbers as one process."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    data = Subset(dataset, range(min(limit, len(dataset)))) if limit is not None else dataset
+    rank, world_size = world()
+    n = min(limit, len(dataset)) if limit is not None else len(dataset)
+    shard = shard_indices(n, rank, world_size)
+    data = dataset if (world_size == 1 and limit is None) else Subset(dataset, shard)
     loader = DataLoader(data, batch_size=batch_size, shuffle=False, num_workers=workers,
                         collate_fn=collate_fn or collate)
     device = next(model.parameters()).device
@@ -254,7 +271,8 @@ def evaluate(cfg: BEVerseConfig, model: nn.Module, dataset: Dataset, out_dir: st
     head = cfg.head
     model.eval()
     with torch.no_grad():
-        for batch in tqdm(loader, desc=f"eval {cfg.name}", disable=not verbose, dynamic_ncols=True):
+        for batch in tqdm(loader, desc=f"eval {cfg.name}" + (f" [rank {rank}/{world_size}]" if world_size > 1 else ""),
+                          disable=not verbose, dynamic_ncols=True):
             outputs = model(to_device(batch, device)).outputs
             if head.det is not None:
                 acc.add_detections(outputs["3dod"], batch[META])
@@ -263,6 +281,13 @@ def evaluate(cfg: BEVerseConfig, model: nn.Module, dataset: Dataset, out_dir: st
             if head.motion is not None:
                 acc.add_motion(outputs["motion"], batch)
 
+    parts = gather_to_main(acc)
+    if parts is None:  # not rank 0: its shard went to rank 0
+        return {}
+    for part in parts[1:]:
+        parts[0].merge(part)
+    acc = parts[0]
+    out.mkdir(parents=True, exist_ok=True)
     result_path = write_submission(acc.results, out / RESULTS_FILE)
     if head.det is None:
         det, reason = dict.fromkeys(DET_KEYS), "the config has no detection head"
@@ -296,9 +321,14 @@ def main(args: argparse.Namespace) -> int:
     cfg = get_config(args.config)
     checkpoint = Path(args.checkpoint) if args.checkpoint else default_checkpoint(args.config)
     version = resolve_version(args.dataroot, args.version)
-    loaded = load_model(cfg, checkpoint, device=args.device, precision=args.precision)
-    model = loaded.model
-    print(f"loaded {checkpoint} on {loaded.device} ({loaded.precision.value})", file=sys.stderr)
-    dataset = BEVerseDataset(args.dataroot, version, cfg, args.split, train=False)
-    evaluate(cfg, model, dataset, args.out, batch_size=args.batch_size, workers=args.workers, limit=args.limit)
+    info = setup_distributed(args.device)  # under torchrun: this rank's process group and device
+    try:
+        loaded = load_model(cfg, checkpoint, device=info.device, precision=args.precision)
+        print(f"loaded {checkpoint} on {loaded.device} ({loaded.precision.value})"
+              + (f", rank {info.rank} of {info.world_size}" if info.distributed else ""), file=sys.stderr)
+        dataset = BEVerseDataset(args.dataroot, version, cfg, args.split, train=False)
+        evaluate(cfg, loaded.model, dataset, args.out, batch_size=args.batch_size, workers=args.workers,
+                 limit=args.limit, verbose=info.is_main)
+    finally:
+        teardown_distributed()
     return 0

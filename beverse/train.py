@@ -41,6 +41,7 @@ from beverse.batch import (FUTURE_EGOMOTIONS, GT_BOXES, GT_DEPTH, GT_LABELS, IMG
                            INSTANCE_FLOW, INSTANCE_OFFSET, MOTION_INSTANCE, MOTION_SEGMENTATION, SEMANTIC_INDICES,
                            collate, to_device)
 from beverse.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from beverse.distributed import DistInfo, launched_by_torchrun, setup_distributed, teardown_distributed
 from beverse.loading import Precision, add_runtime_arguments, load_model, resolve_device, resolve_precision
 from beverse.config import CLASS_NAMES, PRESETS, BEVerseConfig, ResNetConfig, SwinConfig, get_config
 from beverse.losses import (TASK_DET, TASK_MAP, TASK_MOTION, depth_loss, det_loss, det_targets, map_loss,
@@ -152,53 +153,6 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
 # ---------------------------------------------------------------------------------------------------------------
 # Distributed setup
 # ---------------------------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class DistInfo:
-    """Process placement: ``rank`` of ``world_size`` processes, ``device`` of this process."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-    device: torch.device = torch.device("cpu")
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def launched_by_torchrun() -> bool:
-    """True when the environment of ``torchrun`` is present (RANK and WORLD_SIZE)."""
-    return "RANK" in os.environ and "WORLD_SIZE" in os.environ
-
-
-def setup_distributed(device: str | torch.device = "auto") -> DistInfo:
-    """Initialise torch.distributed when launched by torchrun (gloo on CPU, nccl on CUDA); pick the device
-    (``device`` as :func:`beverse.loading.resolve_device`; under torchrun CUDA rank ``LOCAL_RANK`` unless ``cpu``)."""
-    chosen = resolve_device(device)
-    cuda = chosen.type == "cuda"
-    if not launched_by_torchrun():
-        return DistInfo(device=chosen)
-    rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
-    local_rank = int(os.environ.get("LOCAL_RANK", rank))
-    if cuda:
-        torch.cuda.set_device(local_rank)
-        device = torch.device("cuda", local_rank)
-    else:
-        device = torch.device("cpu")
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if cuda else "gloo")
-    return DistInfo(rank, world, local_rank, device)
-
-
-def teardown_distributed() -> None:
-    if dist.is_available() and dist.is_initialized():
-        dist.destroy_process_group()
-
-
 def seed_everything(seed: int, rank: int = 0, iteration: int = -1) -> None:
     """Seed torch, numpy and random from (seed, rank, iteration) (iteration -1: the run's start)."""
     state = np.random.SeedSequence([seed, rank, iteration + 1]).generate_state(2)

@@ -197,3 +197,41 @@ def test_generated_dataroot_train_then_eval_through_the_cli(tmp_path):
     assert all(v is not None and 0.0 <= v <= 100.0 for v in metrics["motion"].values())
     assert (eval_out / "det_eval" / "metrics_summary.json").is_file()
     assert len(json.loads((eval_out / "results_nusc.json").read_text())["results"]) == 8
+
+
+def _eval_rank(rank: int, world_size: int, port: int, out: str) -> None:
+    """One torchrun-like process: its own process group member, model and dataset built as in one process."""
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world_size)
+    try:
+        torch.manual_seed(0)
+        cfg = toy_config(motion_step=2.0)
+        metrics = evaluate(cfg, BEVerse(cfg), FakeBEVDataset(cfg, n=5), out, collate_fn=fake_collate,
+                           verbose=False)
+        assert (metrics != {}) == (rank == 0)  # only rank 0 reports
+    finally:
+        dist.destroy_process_group()
+
+
+def test_two_gloo_processes_evaluate_like_one(tmp_path):
+    """``torchrun --nproc_per_node 2 -m beverse eval``: shards of 3 and 2 samples, gathered on rank 0, give the
+    metrics and the submission of a single process exactly."""
+    import socket
+
+    import torch.multiprocessing as mp
+
+    torch.manual_seed(0)
+    cfg = toy_config(motion_step=2.0)
+    single = evaluate(cfg, BEVerse(cfg), FakeBEVDataset(cfg, n=5), tmp_path / "one", collate_fn=fake_collate,
+                      verbose=False)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.spawn(_eval_rank, args=(2, port, str(tmp_path / "two")), nprocs=2, join=True)
+    assert json.loads((tmp_path / "two" / "metrics.json").read_text()) == single
+    one = json.loads((tmp_path / "one" / "results_nusc.json").read_text())
+    two = json.loads((tmp_path / "two" / "results_nusc.json").read_text())
+    assert set(two["results"]) == {f"fake-{i}" for i in range(5)} and two == one
+    assert all(v is not None for v in single["map"].values())

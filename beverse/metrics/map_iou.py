@@ -42,6 +42,12 @@ class IntersectionOverUnion:
         self.fp += conf.sum(0) - tp + torch.bincount(p[valid_p & ~valid_t], minlength=k).to(torch.float64)
         self.fn += conf.sum(1) - tp + torch.bincount(t[valid_t & ~valid_p], minlength=k).to(torch.float64)
 
+    def merge(self, other: "IntersectionOverUnion") -> None:
+        """Add the counts of ``other`` (another process's shard of the same evaluation)."""
+        self.tp += other.tp
+        self.fp += other.fp
+        self.fn += other.fn
+
     def compute(self) -> torch.Tensor:
         """Per-class IoU ``[n_classes]`` in [0, 1]."""
         denom = self.tp + self.fp + self.fn
@@ -61,6 +67,9 @@ class MapIoU:
     def update(self, pred_indices: torch.Tensor, gt_indices: torch.Tensor) -> None:
         """``[B, H, W]`` (or ``[H, W]``) class indices on the map grid."""
         self.iou.update(pred_indices, gt_indices)
+
+    def merge(self, other: "MapIoU") -> None:
+        self.iou.merge(other.iou)
 
     def compute(self) -> dict[str, object]:
         """{"iou": per-class IoU in percent (list), "miou": mean of classes 1.. in percent}."""

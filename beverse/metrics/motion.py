@@ -72,6 +72,13 @@ class PanopticMetric:
         z = lambda: torch.zeros(self.n_classes, dtype=torch.float64)  # noqa: E731
         self.iou, self.tp, self.fp, self.fn = z(), z(), z(), z()
 
+    def merge(self, other: "PanopticMetric") -> None:
+        """Add the sums of ``other`` (another process's samples; every sample is scored on its own)."""
+        self.iou += other.iou
+        self.tp += other.tp
+        self.fp += other.fp
+        self.fn += other.fn
+
     def update(self, pred_instance: torch.Tensor, gt_instance: torch.Tensor) -> None:
         """``[B, T, H, W]`` instance ids (0 = background); each sample is one sequence."""
         if pred_instance.shape != gt_instance.shape:
@@ -133,6 +140,11 @@ class MotionMetrics:
         for k in self.ranges:
             self.iou[k].reset()
             self.panoptic[k].reset()
+
+    def merge(self, other: "MotionMetrics") -> None:
+        for k in self.ranges:
+            self.iou[k].merge(other.iou[k])
+            self.panoptic[k].merge(other.panoptic[k])
 
     def update(self, pred_segmentation: torch.Tensor, gt_segmentation: torch.Tensor, pred_instance: torch.Tensor,
                gt_instance: torch.Tensor, sample_valid: torch.Tensor | None = None) -> None:
