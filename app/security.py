@@ -111,7 +111,7 @@ class AccessPolicy:
             unspecified = ipaddress.ip_address(bound).is_unspecified
         except ValueError:
             unspecified = False
-        if not unspecified:  # "0.0.0.0" is never a valid Host: pages served from http://0.0.0.0 are foreign
+        if not unspecified:  # the unspecified address is never a valid Host: pages served from it are foreign
             hosts.add(bound)
         if remote:
             hosts |= machine_names()

@@ -108,7 +108,9 @@ class StreamCounters:
         return d
 
 
-class _Clock:
+class StageClock:
+    """``with StageClock(timings, name):`` adds the block's seconds to ``timings[name]`` (nothing when None)."""
+
     def __init__(self, timings: dict[str, float] | None, name: str) -> None:
         self.timings, self.name = timings, name
 
@@ -161,10 +163,10 @@ class StreamingForward:
         def compute() -> tuple[torch.Tensor, torch.Tensor]:
             imgs = frame.imgs.to(self.device)[None]
             with torch.inference_mode(), self.autocast():
-                with _Clock(timings, "image_encoder"):
+                with StageClock(timings, "image_encoder"):
                     feats = self.model.image_view_encoder(imgs)[0]
                 self.counters.images_encoded += imgs.shape[1]
-                with _Clock(timings, "view_transformer"):
+                with StageClock(timings, "view_transformer"):
                     return self.model.lift(feats)
         return self.cache.cached((Kind.DEPTH, frame.key), compute)
 
@@ -172,7 +174,7 @@ class StreamingForward:
         """BEV ``[C, H, W]`` of one frame in its own ego frame (cached)."""
         def compute() -> torch.Tensor:
             depth, context = self.lift(frame, timings)
-            with torch.inference_mode(), self.autocast(), _Clock(timings, "view_transformer"):
+            with torch.inference_mode(), self.autocast(), StageClock(timings, "view_transformer"):
                 bev = self.model.splat(depth[None, None], context[None, None], self._cams(frame))[0, 0]
             self.counters.bev_frames_computed += 1
             return bev
@@ -197,7 +199,7 @@ class StreamingForward:
 
         def present_bev() -> torch.Tensor:
             ti = temporal_inputs
-            with torch.inference_mode(), self.autocast(), _Clock(timings, "temporal"):
+            with torch.inference_mode(), self.autocast(), StageClock(timings, "temporal"):
                 bev = self.model.spatio_temporal(
                     bev_frames, ti.future_egomotions.to(d)[None],
                     None if ti.img_is_valid is None else ti.img_is_valid.to(d)[None],
@@ -209,7 +211,7 @@ class StreamingForward:
             head = self.model.pts_bbox_head
             if not head.cfg.shared_feature:
                 return None
-            with torch.inference_mode(), self.autocast(), _Clock(timings, "task_encoder"):
+            with torch.inference_mode(), self.autocast(), StageClock(timings, "task_encoder"):
                 feat = head.encode_shared(out.present_bev)
             self.counters.shared_encoder_runs += 1
             return feat

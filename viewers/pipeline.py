@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import enum
-import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Hashable, Mapping, Protocol
 
@@ -33,7 +32,7 @@ import torch
 from beverse.cache import DEFAULT_CACHE_BYTES, ByteLRU
 from beverse.config import BEVGrid
 from beverse.model.beverse import BEVerse
-from beverse.streaming import StreamingForward, TemporalInputs, frame_keys_of, item_frames
+from beverse.streaming import StageClock, StreamingForward, TemporalInputs, frame_keys_of, item_frames
 from viewers.backend import FrameRequest, SceneSummary
 from viewers.frame import CameraPart, DepthProbe, StudioFrame, TaskLayer
 from viewers.frame_builder import FrameOptions, SampleContext, camera_part, compose_frame, part_probe, task_layer
@@ -66,18 +65,6 @@ class PipelineCounters:
     items_loaded: int = 0
     camera_parts_built: int = 0
     layers_built: dict[str, int] = field(default_factory=dict)
-
-
-class _Clock:
-    def __init__(self, timings: dict[str, float] | None, name: str) -> None:
-        self.timings, self.name = timings, name
-
-    def __enter__(self) -> None:
-        self.t0 = time.perf_counter()
-
-    def __exit__(self, *exc: object) -> None:
-        if self.timings is not None:
-            self.timings[self.name] = self.timings.get(self.name, 0.0) + time.perf_counter() - self.t0
 
 
 class FramePipeline:
@@ -116,7 +103,7 @@ class FramePipeline:
     # -- pieces -----------------------------------------------------------------------------------------------
     def item(self, token: str, timings: dict[str, float] | None = None) -> dict[str, Any]:
         def load() -> dict[str, Any]:
-            with _Clock(timings, "load_sample"):
+            with StageClock(timings, "load_sample"):
                 it = self.source.load(token)
             self.counters.items_loaded += 1
             return it
@@ -135,7 +122,7 @@ class FramePipeline:
             bev_frames = torch.stack([self.stream.bev_frame(f, timings) for f in frames])[None]
             self.boundary("camera part")
             scene, index = self.source.locate(token)
-            with _Clock(timings, "postprocess"):
+            with StageClock(timings, "postprocess"):
                 part = camera_part(self.model, item, depth, bev_frames, SampleContext(scene.name, index),
                                    self.options, self.random_weights)
             self.counters.camera_parts_built += 1
@@ -154,7 +141,7 @@ class FramePipeline:
             self.boundary(f"{task} decoder")
             output = self.stream.head(token, present, task, grid, align, temporal, timings, cache_outputs=False)
             self.boundary(f"{task} post-processing")
-            with _Clock(timings, "postprocess"):
+            with StageClock(timings, "postprocess"):
                 layer = task_layer(self.model, task, output, grid, item)
             self.counters.layers_built[task] = self.counters.layers_built.get(task, 0) + 1
             return layer
