@@ -8,6 +8,7 @@ attaches to a rerun it did not start.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -100,6 +101,17 @@ class Serve:
         except subprocess.TimeoutExpired:
             self.kill()
             raise AssertionError(f"beverse serve ignored {signal.Signals(sig).name}:\n{self.output}")
+
+    @contextlib.contextmanager
+    def running(self):
+        """``with Serve(...).running() as srv``: the server ready inside; stopped (SIGTERM) and cleaned up after,
+        whatever happened inside (for fixtures that share one server)."""
+        try:
+            self.ready()
+            yield self
+        finally:
+            self.stop()
+            self.kill()
 
     def kill(self) -> None:
         """Test cleanup: SIGKILL the server and anything left of its children."""

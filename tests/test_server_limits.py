@@ -20,15 +20,10 @@ QUOTA_MB = 2
 def served(tmp_path_factory):
     (api,) = free_ports(1)
     rec = tmp_path_factory.mktemp("limits") / "rec"
-    srv = Serve("--port", str(api), "--no-viser", "--no-rerun", "--max-queue", "2", "--recordings", str(rec),
-                "--recordings-quota-mb", str(QUOTA_MB), "--cache-mb", "512")
-    try:
-        srv.ready()
+    with Serve("--port", str(api), "--no-viser", "--no-rerun", "--max-queue", "2", "--recordings", str(rec),
+                "--recordings-quota-mb", str(QUOTA_MB), "--cache-mb", "512").running() as srv:
         srv.recordings = rec
         yield srv
-    finally:
-        srv.stop()
-        srv.kill()
 
 
 @pytest.fixture(scope="module")

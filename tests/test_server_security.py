@@ -24,15 +24,10 @@ SUBPROTOCOL = f"viser-v{viser.__version__}"
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory):
     api, vis = free_ports(2)
-    srv = Serve("--port", str(api), "--viser-port", str(vis), "--no-rerun", "--recordings",
-                str(tmp_path_factory.mktemp("sec") / "rec"))
-    try:
-        srv.ready()
+    with Serve("--port", str(api), "--viser-port", str(vis), "--no-rerun", "--recordings",
+                str(tmp_path_factory.mktemp("sec") / "rec")).running() as srv:
         srv.viser_port = vis
         yield srv
-    finally:
-        srv.stop()
-        srv.kill()
 
 
 @pytest.fixture(scope="module")
@@ -169,15 +164,10 @@ def test_viser_serves_its_own_page_and_the_landing_page(studio):
 @pytest.fixture(scope="module")
 def guarded(tmp_path_factory):
     api, vis = free_ports(2)
-    srv = Serve("--port", str(api), "--viser-port", str(vis), "--no-rerun", "--require-token", "--recordings",
-                str(tmp_path_factory.mktemp("tok") / "rec"))
-    try:
-        srv.ready()
+    with Serve("--port", str(api), "--viser-port", str(vis), "--no-rerun", "--require-token", "--recordings",
+                str(tmp_path_factory.mktemp("tok") / "rec")).running() as srv:
         srv.viser_port = vis
         yield srv
-    finally:
-        srv.stop()
-        srv.kill()
 
 
 def test_the_token_is_printed_as_a_url_and_required(guarded):
