@@ -146,17 +146,31 @@ def save_checkpoint(model: nn.Module, path: str | os.PathLike, meta: dict[str, A
     _atomic_save(obj, Path(path))
 
 
+RESUME_KEYS = ("iteration", "scheduler")
+"""Entries of a training checkpoint that a *resume state* keeps (``export_weights(resumable=True)``): the schedule
+position, without the optimizer moments (which would double the file and must never be committed)."""
+
+
 def export_weights(src: str | os.PathLike, dst: str | os.PathLike, meta: dict[str, Any] | None = None,
-                   half: bool = True, keep_fp32: tuple[str, ...] = ("frustum",)) -> int:
+                   half: bool = True, keep_fp32: tuple[str, ...] = ("frustum",), resumable: bool = False) -> int:
     """Write the model weights of checkpoint ``src`` (a training checkpoint: optimizer state etc. dropped) to
     ``dst``, floating tensors stored as float16 when ``half`` (except keys containing ``keep_fp32``; loading casts
-    them back to the model's float32). ``meta`` is merged over the source's. Returns the bytes written."""
+    them back to the model's float32). ``meta`` is merged over the source's. ``resumable`` also keeps the schedule
+    position (:data:`RESUME_KEYS`) so ``beverse train --resume dst`` continues the schedule with fresh optimizer
+    moments. Returns the bytes written."""
     sd, src_meta = read_state_dict(src)
+    extra: dict[str, Any] = {}
+    if resumable:
+        obj = torch.load(Path(src), map_location="cpu", weights_only=True)
+        missing = [k for k in RESUME_KEYS if k not in obj]
+        if missing:
+            raise CheckpointError(f"{src} has no {', '.join(missing)}: not a training checkpoint of `beverse train`")
+        extra = {k: obj[k] for k in RESUME_KEYS}
     if half:
         sd = {k: (v.half() if v.is_floating_point() and not any(s in k for s in keep_fp32) else v)
               for k, v in sd.items()}
         meta = {"stored_dtype": "float16 (cast to float32 on load)", **(meta or {})}
-    _atomic_save({"meta": {**src_meta, **(meta or {})}, "state_dict": sd}, Path(dst))
+    _atomic_save({"meta": {**src_meta, **(meta or {})}, "state_dict": sd, **extra}, Path(dst))
     return Path(dst).stat().st_size
 
 

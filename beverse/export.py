@@ -2,7 +2,8 @@
 
 ``beverse export --checkpoint runs/x/latest.pth --out sample_data/checkpoints/nano.pth --config nano --note "..."``
 drops the optimizer and schedule state, stores floating weights as float16 (``--fp32`` keeps them), and checks
-that the result loads strictly into the preset's model.
+that the result loads strictly into the preset's model. ``--resumable`` keeps the schedule position (not the
+optimizer moments): a small file a long CPU training run can be committed as and resumed from on another machine.
 """
 from __future__ import annotations
 
@@ -22,10 +23,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="preset the weights belong to (checked by a strict load)")
     parser.add_argument("--note", default="", help="free text stored in the file's meta")
     parser.add_argument("--fp32", action="store_true", help="keep float32 storage")
+    parser.add_argument("--resumable", action="store_true",
+                        help="also keep the schedule position (iteration, one-cycle state; no optimizer moments): "
+                             "`beverse train --resume OUT` continues the schedule from it")
 
 
 def main(args: argparse.Namespace) -> int:
-    size = export_weights(args.checkpoint, args.out, {"config": args.config, "note": args.note}, half=not args.fp32)
+    size = export_weights(args.checkpoint, args.out, {"config": args.config, "note": args.note}, half=not args.fp32,
+                          resumable=args.resumable)
     model = load_model(args.config, args.out, device="cpu", fuse=False).model  # strict: raises if it does not fit
     print(f"{args.out}: {size / 1e6:.1f} MB, {len(model.state_dict())} tensors, loads strictly into {args.config}")
     return 0

@@ -117,8 +117,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=cli_args.positive_float, default=BASE_LR, help="base learning rate")
     parser.add_argument("--workers", type=cli_args.non_negative_int, default=0, help="data loader worker processes")
     parser.add_argument("--seed", type=cli_args.non_negative_int, default=0)
-    parser.add_argument("--resume", type=cli_args.existing_file, default=None,
-                        help="checkpoint written by this command to continue from")
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument("--resume", type=cli_args.existing_file, default=None,
+                        help="checkpoint written by this command to continue from, or a resume state of `beverse "
+                             "export --resumable` (schedule position kept, optimizer moments start afresh)")
+    start.add_argument("--init-from", type=cli_args.existing_file, default=None,
+                        help="start from these weights (strict; e.g. the demo checkpoint) with a new optimizer and a "
+                             "new schedule over --max-iters (fine-tuning); not with --resume")
     parser.add_argument("--swin-imagenet", type=cli_args.existing_file, default=None,
                         help="ImageNet backbone weights (official Swin release, or torchvision ResNet), non-strict")
     parser.add_argument("--cbgs", action="store_true", help="CBGS class-balanced resampling of the train set")
@@ -432,12 +437,17 @@ class Trainer:
         weights_loaded = False
         if model is not None:
             module = model
-        elif args.resume:  # the weights come from the checkpoint (strict); optimizer and schedule in resume()
-            module = load_model(cfg, args.resume, device=self.info.device, fuse=False).model.train()
+        elif args.resume or getattr(args, "init_from", None):
+            # the weights come from the checkpoint (strict); optimizer and schedule of --resume in resume()
+            if args.resume and getattr(args, "init_from", None):
+                raise ValueError("--resume and --init-from exclude each other (--resume continues a run, "
+                                 "--init-from starts a new one from weights)")
+            module = load_model(cfg, args.resume or args.init_from, device=self.info.device,
+                                fuse=False).model.train()
             weights_loaded = True
         else:
             module = BEVerse(cfg)
-        if not getattr(args, "official_init", False) and not args.resume:
+        if not getattr(args, "official_init", False) and not weights_loaded:
             apply_prior_init(module)
         if args.swin_imagenet:
             missing, unexpected = load_imagenet_backbone(module, args.swin_imagenet)
@@ -495,9 +505,13 @@ class Trainer:
         if weights:
             load_checkpoint(self.module, path, strict=True)
         obj = torch.load(path, map_location="cpu", weights_only=True)
-        if "optimizer" not in obj or "iteration" not in obj:
-            raise CheckpointError(f"{path} has no optimizer / iteration: not a training checkpoint")
-        self.optimizer.load_state_dict(obj["optimizer"])
+        if "iteration" not in obj:
+            raise CheckpointError(f"{path} has no iteration: not a training checkpoint or resume state "
+                                  "(weights only? use --init-from)")
+        if "optimizer" not in obj:  # a resume state (beverse export --resumable): moments rebuild from zero
+            self._print(f"{path} is a resume state without optimizer moments: AdamW restarts its moments")
+        else:
+            self.optimizer.load_state_dict(obj["optimizer"])
         for group in self.optimizer.param_groups:  # the optimizer state may be on another device
             for p in group["params"]:
                 for k, v in self.optimizer.state.get(p, {}).items():

@@ -252,3 +252,63 @@ def test_imagenet_backbone_init_is_non_strict_and_loads_matching_weights(tmp_pat
     assert all(torch.equal(loaded[k], imagenet[k]) for k in source)
     # the rest of the model keeps its own initialisation
     assert not all(bool((p == 0.5).all()) for p in trainer.module.img_neck.parameters())
+
+
+def test_resume_state_without_optimizer_continues_the_schedule(tmp_path):
+    """`beverse export --resumable` keeps fp16 weights + the schedule position (no optimizer moments): a resumed run
+    starts at the saved iteration with the saved schedule's learning rate and the saved weights (to fp16)."""
+    from beverse.checkpoint import export_weights
+
+    cfg = toy_config()
+    ds = FakeBEVDataset(cfg, n=2)
+    train(cfg, _args(tmp_path / "a", "--max-iters", "4"), dataset=ds, collate_fn=fake_collate)
+    state = tmp_path / "state.pth"
+    export_weights(tmp_path / "a" / "epoch_1.pth", state, {"note": "resume state"}, resumable=True)
+    obj = _checkpoint(state)
+    assert "optimizer" not in obj and obj["iteration"] == 2 and obj["scheduler"]["last_iter"] >= 1
+    assert all(v.dtype == torch.float16 for k, v in obj["state_dict"].items()
+               if v.is_floating_point() and "frustum" not in k)
+    # smaller than the training checkpoint it came from (no moments, half precision)
+    assert state.stat().st_size < 0.4 * (tmp_path / "a" / "epoch_1.pth").stat().st_size
+
+    resumed = Trainer(cfg, _args(tmp_path / "b", "--max-iters", "4", "--resume", str(state)), dataset=ds,
+                      collate_fn=fake_collate)
+    assert resumed.iteration == 2
+    assert resumed.optimizer.state_dict()["state"] == {}  # fresh moments
+    src = _checkpoint(tmp_path / "a" / "epoch_1.pth")["state_dict"]
+    for k, v in resumed.module.state_dict().items():
+        assert torch.equal(v.float(), src[k].half().float() if src[k].is_floating_point() and "frustum" not in k
+                           else src[k].float()), k
+    # the schedule continues where it stopped: the same LR the uninterrupted run had at iteration 3
+    fresh = Trainer(cfg, _args(tmp_path / "c", "--max-iters", "4"), dataset=ds, collate_fn=fake_collate)
+    for it in range(3):
+        fresh.scheduler.step(it)
+    resumed.scheduler.step(2)
+    assert resumed.scheduler.current_lr() == pytest.approx(fresh.scheduler.current_lr(), rel=1e-9)
+    assert resumed.run()["iteration"] == 4
+
+    # a weights-only file is refused by --resume (it has no position) with a pointer to --init-from
+    weights = tmp_path / "weights.pth"
+    export_weights(tmp_path / "a" / "latest.pth", weights)
+    from beverse.checkpoint import CheckpointError
+    with pytest.raises(CheckpointError, match="--init-from"):
+        Trainer(cfg, _args(tmp_path / "d", "--max-iters", "4", "--resume", str(weights)), dataset=ds,
+                collate_fn=fake_collate)
+
+
+def test_init_from_weights_starts_a_new_schedule(tmp_path):
+    from beverse.checkpoint import export_weights
+
+    cfg = toy_config()
+    ds = FakeBEVDataset(cfg, n=2)
+    train(cfg, _args(tmp_path / "a", "--max-iters", "2"), dataset=ds, collate_fn=fake_collate)
+    weights = tmp_path / "weights.pth"
+    export_weights(tmp_path / "a" / "latest.pth", weights, resumable=False, half=False)
+    tuned = Trainer(cfg, _args(tmp_path / "b", "--max-iters", "6", "--init-from", str(weights)), dataset=ds,
+                    collate_fn=fake_collate)
+    assert tuned.iteration == 0 and tuned.scheduler.total_iters == 6
+    src = _checkpoint(weights)["state_dict"]
+    for k, v in tuned.module.state_dict().items():
+        assert torch.equal(v, src[k].to(v.dtype)), k  # loaded as is: no prior init applied on top
+    with pytest.raises(SystemExit):
+        _args(tmp_path / "c", "--init-from", str(weights), "--resume", str(weights))
