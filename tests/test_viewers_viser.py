@@ -129,7 +129,13 @@ def test_scene_nodes_arrive(tab):
     for layer in ("det_heatmap", "map_pred", "map_gt", "map_diff", "motion_segmentation", "motion_instances",
                   "motion_centerness", "motion_flow", "bev_feature_norm"):
         assert types[f"/bev/{layer}"] == "ImageMessage", layer
-    assert any(n.startswith("/boxes/pred/labels/") for n in types)
+    from viewers.legend import label_selection
+    from viewers.viser_scene import LABEL_MAX_DISTANCE_M, LABEL_MIN_SEPARATION_M, MAX_LABELS
+
+    pred = view.frame.pred_boxes.above(view.view_score())
+    expected = label_selection(pred.centers, pred.scores, MAX_LABELS, LABEL_MAX_DISTANCE_M, LABEL_MIN_SEPARATION_M)
+    shown = [h for h in view.drawer._labels if h.visible]
+    assert len(shown) == len(expected) <= MAX_LABELS, "top-N labels near the ego, at most MAX_LABELS"
     frustum = _last(client, "/cameras/CAM_FRONT")["props"]
     assert frustum["_image_data"] is not None  # the camera image rides on the frustum
     bev = _last(client, "/bev/map_pred")["props"]
@@ -171,8 +177,10 @@ def test_layer_toggle_sends_only_visibility(tab, studio_viser):
     assert msgs and all(m["type"] == "SetSceneNodeVisibilityMessage" for m in msgs), [m["type"] for m in msgs]
     assert [(m["name"], m["visible"]) for m in msgs] == [("/bev/det_heatmap", True)]
     assert studio.session.counters.predictions == predictions
-    assert view.last_sent == []
+    assert view.last_sent == ["legend"], "no scene content; the legend panel follows the visible layers"
+    assert 'data-key="det_heatmap"' in view.c.legend.content
     _change(client, view, "det heatmap", False)
+    assert 'data-key="det_heatmap"' not in view.c.legend.content
 
 
 def test_grid_slider_redecodes_only_that_task(tab, studio_viser):

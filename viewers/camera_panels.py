@@ -1,11 +1,12 @@
-"""2D camera panels for the GUI: the network-input image with projected boxes, beside its expected-depth and
-depth-entropy images (turbo colours, upsampled from the ``[fH, fW]`` depth-net grid)."""
+"""2D camera panels for the GUI: the network-input image with projected boxes (predictions solid in their class
+colour, GT dashed in the lighter GT colour of its class: :func:`viewers.legend.gt_class_colors`), beside its
+expected-depth and depth-entropy images (turbo colours, upsampled from the ``[fH, fW]`` depth-net grid)."""
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from viewers.colors import GT_BOX_COLOR, class_colors, colormap
+from viewers.colors import class_colors, colormap
 from viewers.frame import Boxes, CameraView
 from viewers.geometry3d import projected_box_segments
 
@@ -14,12 +15,23 @@ MAX_ENTROPY = float(np.log(59.0))
 SEPARATOR = 4
 
 
-def draw_boxes(image: np.ndarray, cam: CameraView, boxes: Boxes, color: tuple[int, int, int] | None) -> np.ndarray:
-    """Projected wireframes on a copy of ``image`` (class colours when ``color`` is None)."""
+def draw_boxes(image: np.ndarray, cam: CameraView, boxes: Boxes, color: tuple[int, int, int] | None,
+               gt: bool = False) -> np.ndarray:
+    """Projected wireframes on a copy of ``image``: solid in class colours when ``color`` is None (one colour
+    otherwise); ``gt``: dashed in the GT class colours (:data:`viewers.legend.GT_DASH_PX`)."""
+    from viewers import legend as lg  # legend reads this module's constants
+
     out = np.ascontiguousarray(image.copy())
     segs, owner = projected_box_segments(boxes.centers, boxes.sizes, boxes.yaw, cam.cam_to_ego, cam.intrinsic,
                                          image.shape[:2])
     if not len(segs):
+        return out
+    if gt:
+        dashes, downer = lg.dashed_segments(segs, *lg.GT_DASH_PX, owner=owner)
+        pts = np.clip(np.round(dashes), -1e4, 1e4).astype(np.int32)
+        for (a, b), c in zip(pts, lg.gt_class_colors(boxes.labels[downer])):
+            cv2.line(out, tuple(int(v) for v in a), tuple(int(v) for v in b), tuple(int(v) for v in c), 1,
+                     cv2.LINE_AA)
         return out
     pts = np.clip(np.round(segs), -1e4, 1e4).astype(np.int32).reshape(-1, 2, 1, 2)  # [k, 2 ends, 1, xy]
     cols = class_colors(boxes.labels[owner]) if color is None else np.tile(np.asarray(color, np.uint8), (len(segs), 1))
@@ -40,10 +52,10 @@ def depth_strip(cam: CameraView) -> np.ndarray:
 
 def camera_panel(cam: CameraView, pred: Boxes, gt: Boxes | None, probe_uv: tuple[float, float] | None = None,
                  strip: np.ndarray | None = None, base: np.ndarray | None = None) -> np.ndarray:
-    """``[H, 3 W + 2 sep, 3]`` uint8: image (GT blue, predictions by class, probe pixel as a ring), expected depth,
-    entropy. ``strip``: :func:`depth_strip` of ``cam`` and ``base``: the image with ``gt`` drawn, when the caller
+    """``[H, 3 W + 2 sep, 3]`` uint8: image (GT dashed in GT class colours, predictions solid by class, probe pixel
+    as a ring), expected depth, entropy. ``strip``: :func:`depth_strip` of ``cam`` and ``base``: the image with ``gt`` drawn, when the caller
     keeps them (they depend on the sample only)."""
-    img = base if base is not None else (draw_boxes(cam.image, cam, gt, GT_BOX_COLOR) if gt is not None
+    img = base if base is not None else (draw_boxes(cam.image, cam, gt, None, gt=True) if gt is not None
                                          else cam.image)
     img = draw_boxes(img, cam, pred, None)
     if probe_uv is not None:

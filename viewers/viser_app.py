@@ -23,20 +23,91 @@ import viser
 import viser.uplot
 
 from beverse.config import CAMERA_NAMES, BEVGrid
+from beverse.metrics.depth import DepthErrorSums
 from viewers.backend import FrameRequest, SceneSummary, StudioBackend
 from viewers.camera_panels import camera_panel, depth_strip, draw_boxes
-from viewers.colors import GT_BOX_COLOR
 from viewers.frame import DepthProbe, StudioFrame
 from viewers.frame_builder import part_probe
 from viewers.geometry3d import pick_camera_pixel, ray_ground_point
+from viewers.legend import depth_debug_panels, horizon_label, legend_panel_html
 from viewers.viser_export import scene_html
-from viewers.viser_scene import MapMode, Overlay, SceneDrawer, ViewState
+from viewers.viser_scene import (CAMERA_PRESETS, INITIAL_PRESET, CameraPreset, MapMode, Overlay, SceneDrawer,
+                                 ViewState, frustum_pixel, legend_keys)
+from viewers.worst_frames import (DEFAULT_TABLE_COLUMNS, FrameRow, MatchConfig, RowConfig, available_columns,
+                                  depth_metrics_markdown, frame_depth_sums, frame_row, worst_first,
+                                  worst_frames_markdown)
 
 log = logging.getLogger("beverse.viser")
 
 PLAY_INTERVAL_S = 1.0
 GRID_SLIDER_STEP = 0.4
 STEP_RANGE = (0.1, 3.2, 0.05)
+MAX_LABEL_SLIDER = 30
+DEBUG_PANEL_WIDTH = 440
+"""Pixels: the depth-debugging images (352 px wide network input) are shown at least at their own size."""
+DEPTH_PANELS: tuple[str, ...] = ("expected_depth", "depth_entropy", "gt_depth", "depth_abs_error")
+"""The depth-debugging pictures of :func:`viewers.legend.depth_debug_panels`, in display order."""
+PROBE_SERIES_COLORS: tuple[str, ...] = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b")
+WORST_JUMPS = 10
+"""Buttons under the worst-frames table (one per worst keyframe)."""
+
+KEYBOARD_GUARD_HTML = (
+    '<img alt="" src="data:," style="display:none" onerror="if(!window.__beverseKeys){window.__beverseKeys=1;'
+    "document.body.addEventListener('keydown',function(e){var t=e.target;"
+    "if(t&&t.closest&&t.closest('[role=slider],[role=tab],[role=combobox],[role=option],button')"
+    "&&/^(Arrow|Page|Home|End)/.test(e.key)){e.stopPropagation();}},false);}\">")
+"""viser's camera controls (``client/src/CameraControls.tsx``) listen for arrow / WASD keys on ``document`` and skip
+only ``INPUT`` / ``TEXTAREA`` / ``SELECT`` / contenteditable targets, so an arrow key on a focused slider thumb
+(a ``div role=slider``) also orbits the camera, and viser has no Python switch for it. This HTML element (its
+inline ``onerror`` runs once when viser inserts it) adds a ``keydown`` listener on ``<body>`` that stops arrow /
+page / home / end keys from a focused GUI control before they reach ``document``: React (listening on its root,
+inside ``<body>``) still moves the slider, the 3D camera does not move."""
+
+
+def horizon_marks(n_future: int) -> tuple[tuple[int, str], ...]:
+    """Slider marks of the prediction horizon: ``(0, "now"), (1, "+0.5 s") ...``."""
+    return tuple((t, horizon_label(t)) for t in range(n_future + 1))
+
+
+def timestep_markdown(step: int) -> str:
+    return f"future timestep shown: **{horizon_label(step)}**" + (" (present frame)" if step == 0 else "")
+
+
+def range_marks(bound: tuple[float, float, float]) -> tuple[tuple[float, str], ...]:
+    """End and middle marks of a grid-range slider (metres)."""
+    lo, hi = float(bound[0]), float(bound[1])
+    return tuple((v, f"{v:g}") for v in (lo, (lo + hi) / 2, hi))
+
+
+def grid_markdown(g: BEVGrid) -> str:
+    """A task grid in words: ``x -30.0 … 30.0 m · y ... · cell 0.30 m → 200 × 100 cells``."""
+    nx = int(round((g.xbound[1] - g.xbound[0]) / g.xbound[2]))
+    ny = int(round((g.ybound[1] - g.ybound[0]) / g.ybound[2]))
+    return (f"x **{g.xbound[0]:.1f} … {g.xbound[1]:.1f} m** · y **{g.ybound[0]:.1f} … {g.ybound[1]:.1f} m** · "
+            f"cell **{g.xbound[2]:.2f} m** → {nx} × {ny} cells")
+
+
+def stats_markdown(f: StudioFrame, score_threshold: float) -> str:
+    """The frame's statistics as markdown tables (what is shown, map IoU per class, work and stage timings)."""
+    work = f.counters.get("work", {}) if isinstance(f.counters, dict) else {}
+    runs = work.get("decoder_runs", {})
+    shown = len(f.pred_boxes.above(score_threshold))
+    gt = "no GT" if f.gt_boxes is None else str(len(f.gt_boxes))
+    lines = []
+    if f.random_weights:
+        lines.append("**⚠ random weights: predictions are meaningless**\n")
+    lines += ["| | |", "|---|---|",
+              f"| scene | {f.scene_name} |", f"| keyframe | {f.index_in_scene} |",
+              f"| predicted boxes shown | {shown} (score ≥ {score_threshold:.2f}) |", f"| GT boxes | {gt} |",
+              f"| images encoded (this update) | {work.get('images_encoded', 0)} |",
+              f"| decoder runs (this update) | {', '.join(f'{t} {n}' for t, n in runs.items()) or 'none'} |"]
+    if f.map_iou:
+        lines += ["", "| map IoU (%) | " + " | ".join(k.replace("_", " ") for k in f.map_iou) + " |",
+                  "|---|" + "---:|" * len(f.map_iou),
+                  "| | " + " | ".join(f"{v:.1f}" for v in f.map_iou.values()) + " |"]
+    if f.timings:
+        lines += ["", "| stage | ms |", "|---|---:|"] + [f"| {k} | {v * 1000:.0f} |" for k, v in f.timings.items()]
+    return "\n".join(lines)
 
 
 @dataclass
@@ -71,6 +142,33 @@ class ClientControls:
     camera_images: dict[str, Any] = field(default_factory=dict)
     share: Any = None
     stats: Any = None
+    views: Any = None
+    open_debug: Any = None
+    timestep_text: Any = None
+    max_labels: Any = None
+    legend: Any = None
+    grid_text: dict[str, Any] = field(default_factory=dict)
+    debug_panel: Any = None
+    depth_camera: Any = None
+    depth_metrics: Any = None
+    depth_images: dict[str, Any] = field(default_factory=dict)
+    depth_all_plot: Any = None
+    depth_all_text: Any = None
+    worst_scan: Any = None
+    worst_progress: Any = None
+    worst_sort: Any = None
+    worst_table: Any = None
+    worst_jumps_folder: Any = None
+    worst_jumps: list[Any] = field(default_factory=list)
+
+
+def _sum_depth(frames: Any) -> dict[str, DepthErrorSums]:
+    """Camera -> summed depth error sums over ``frames`` (each ``{camera: DepthErrorSums}``)."""
+    out: dict[str, DepthErrorSums] = {}
+    for f in frames:
+        for cam, sm in f.items():
+            out[cam] = out.get(cam, DepthErrorSums()) + sm
+    return out
 
 
 class ClientView:
@@ -113,6 +211,15 @@ class ClientView:
         self.last_sent: list[str] = []  # node groups whose content the last update sent
         self.c = ClientControls()
         self._image_size = (0, 0)
+        self._cam_uv: dict[str, tuple[float, float]] = {}  # camera -> its probe pixel (the depth-debugging plot)
+        self._legend_key: tuple | None = None
+        self._depth_key: tuple | None = None
+        self._depth_all_key: tuple | None = None
+        self._seen_depth: dict[str, dict[str, dict[str, DepthErrorSums]]] = {}  # scene -> token -> camera -> sums
+        self._rows_cache: dict[tuple, list[FrameRow]] = {}  # (scene, request, threshold) -> rows of every keyframe
+        self.worst_rows: list[FrameRow] | None = None
+        self.scans = 0  # scene scans computed (a cached one does not count)
+        self._scan_lock = threading.Lock()
         self._build_gui()
         self._thread = threading.Thread(target=self._loop, name=f"viser-client-{client.client_id}", daemon=True)
         self._thread.start()
@@ -120,33 +227,24 @@ class ClientView:
 
     # -- GUI --------------------------------------------------------------------------------------------------
     def _build_gui(self) -> None:
+        """The main panel (view presets, Sample, Display, Legend open; Model, Depth probe, Cameras, Stats folded) and
+        a standalone left panel with the "Depth debugging" and "Worst frames" tabs (folded until opened)."""
         gui, c = self.client.gui, self.c
         c.status = gui.add_markdown(f"**BEVerse Studio** · {self.backend.status_line()}")
+        gui.add_html(KEYBOARD_GUARD_HTML)
+        c.views = gui.add_button_group("view", [p.value for p in CameraPreset])
+        c.open_debug = gui.add_button("depth debugging · worst frames", hint="opens the panel on the left")
         with gui.add_folder("Sample"):
             names = [s.name for s in self.scenes] or ["(no scenes)"]
             c.scene = gui.add_dropdown("scene", names, initial_value=names[0])
             n = len(self.scenes[0].sample_tokens) if self.scenes else 1
             c.sample = gui.add_slider("sample", min=0, max=max(n - 1, 1), step=1, initial_value=0)
             c.play = gui.add_checkbox("play", False)
-        with gui.add_folder("Model"):
-            c.temporal = gui.add_checkbox("temporal fusion", True)
-            c.align = gui.add_checkbox("ego-motion alignment", True)
-            ex = self._extent
-            for task, g in self._grids.items():
-                with gui.add_folder(f"grid sampler: {task}", expand_by_default=False):
-                    c.grids[task] = TaskGridControls(
-                        x=gui.add_multi_slider(f"{task} x range (m)", min=ex.xbound[0], max=ex.xbound[1],
-                                               step=GRID_SLIDER_STEP, initial_value=(g.xbound[0], g.xbound[1]),
-                                               min_range=GRID_SLIDER_STEP),
-                        y=gui.add_multi_slider(f"{task} y range (m)", min=ex.ybound[0], max=ex.ybound[1],
-                                               step=GRID_SLIDER_STEP, initial_value=(g.ybound[0], g.ybound[1]),
-                                               min_range=GRID_SLIDER_STEP),
-                        step=gui.add_slider(f"{task} cell size (m)", min=STEP_RANGE[0], max=STEP_RANGE[1],
-                                            step=STEP_RANGE[2], initial_value=round(g.xbound[2], 2)))
-            c.reset_grids = gui.add_button("reset grids")
         with gui.add_folder("Display"):
             n_future = 4
-            c.timestep = gui.add_slider("future timestep", min=0, max=max(n_future, 1), step=1, initial_value=0)
+            c.timestep = gui.add_slider("future timestep", min=0, max=max(n_future, 1), step=1, initial_value=0,
+                                        marks=horizon_marks(n_future))
+            c.timestep_text = gui.add_markdown(timestep_markdown(0))
             c.score = gui.add_slider("score threshold", min=0.0, max=1.0, step=0.01,
                                      initial_value=self.view.score_threshold)
             for o in Overlay:
@@ -154,9 +252,31 @@ class ClientView:
             c.map_mode = gui.add_dropdown("map shows", [m.value for m in MapMode], initial_value=MapMode.PRED.value)
             for key, label, val in (("pred", "predicted boxes", True), ("gt", "GT boxes", True),
                                     ("points", "lifted points", True), ("cameras", "camera frustums", True),
-                                    ("trajectories", "trajectories", True)):
+                                    ("trajectories", "trajectories", True), ("labels", "box labels", True)):
                 c.toggles[key] = gui.add_checkbox(label, val)
-        with gui.add_folder("Depth probe"):
+            c.max_labels = gui.add_slider("max labels", min=1, max=MAX_LABEL_SLIDER, step=1,
+                                          initial_value=self.view.max_labels,
+                                          hint="top-N predictions by score within 40 m, 4 m apart")
+        with gui.add_folder("Legend"):
+            c.legend = gui.add_html(legend_panel_html(legend_keys(None, self.view)))
+        with gui.add_folder("Model", expand_by_default=False):
+            c.temporal = gui.add_checkbox("temporal fusion", True)
+            c.align = gui.add_checkbox("ego-motion alignment", True)
+            ex = self._extent
+            for task, g in self._grids.items():
+                with gui.add_folder(f"grid sampler: {task}", expand_by_default=False):
+                    c.grid_text[task] = gui.add_markdown(grid_markdown(g))
+                    c.grids[task] = TaskGridControls(
+                        x=gui.add_multi_slider(f"{task} x range (m)", min=ex.xbound[0], max=ex.xbound[1],
+                                               step=GRID_SLIDER_STEP, initial_value=(g.xbound[0], g.xbound[1]),
+                                               min_range=GRID_SLIDER_STEP, marks=range_marks(ex.xbound)),
+                        y=gui.add_multi_slider(f"{task} y range (m)", min=ex.ybound[0], max=ex.ybound[1],
+                                               step=GRID_SLIDER_STEP, initial_value=(g.ybound[0], g.ybound[1]),
+                                               min_range=GRID_SLIDER_STEP, marks=range_marks(ex.ybound)),
+                        step=gui.add_slider(f"{task} cell size (m)", min=STEP_RANGE[0], max=STEP_RANGE[1],
+                                            step=STEP_RANGE[2], initial_value=round(g.xbound[2], 2)))
+            c.reset_grids = gui.add_button("reset grids")
+        with gui.add_folder("Depth probe", expand_by_default=False):
             c.probe_camera = gui.add_dropdown("probe camera", list(CAMERA_NAMES), initial_value="CAM_FRONT")
             c.probe_u = gui.add_slider("probe u (px)", min=0, max=351, step=1, initial_value=176)
             c.probe_v = gui.add_slider("probe v (px)", min=0, max=127, step=1, initial_value=64)
@@ -166,14 +286,45 @@ class ClientView:
                  viser.uplot.Series(label="p(depth)", stroke="#1f77b4", fill="rgba(31,119,180,0.3)", width=2),
                  viser.uplot.Series(label="GT depth", stroke="#d62728", width=2)),
                 title="depth distribution", scales={"x": {"time": False}}, aspect=1.6)
-            c.probe_text = gui.add_markdown("")
+            c.probe_text = gui.add_markdown("click a camera image on its frustum (or the ground) to probe a pixel")
         with gui.add_folder("Cameras (image | expected depth | entropy)", expand_by_default=False):
             blank = np.zeros((8, 24, 3), np.uint8)
             for cam in CAMERA_NAMES:
                 c.camera_images[cam] = gui.add_image(blank, label=cam, format="jpeg")
+        with gui.add_folder("Stats", expand_by_default=False):
+            c.stats = gui.add_markdown("")
         c.share = gui.add_button("Share: download offline HTML")
-        c.stats = gui.add_markdown("")
+        self._build_debug_panel()
         self._bind()
+
+    def _build_debug_panel(self) -> None:
+        """A standalone panel docked left, wide enough for network-input-size images (:data:`DEBUG_PANEL_WIDTH`),
+        with the depth-debugging view of one camera and the worst-frames list; folded at start."""
+        gui, c = self.client.gui, self.c
+        c.debug_panel = gui.add_panel()
+        blank = np.full((8, 24, 3), 255, np.uint8)
+        with c.debug_panel.add_tab("Depth debugging"):
+            c.depth_camera = gui.add_dropdown("depth camera", list(CAMERA_NAMES), initial_value="CAM_FRONT")
+            c.depth_metrics = gui.add_markdown("")
+            for key in DEPTH_PANELS:
+                c.depth_images[key] = gui.add_image(blank, label=None, format="png")
+            c.depth_all_plot = gui.add_uplot(
+                (np.arange(2, dtype=np.float64),) + tuple(np.zeros(2) for _ in CAMERA_NAMES),
+                (viser.uplot.Series(label="depth (m)"),) + tuple(
+                    viser.uplot.Series(label=cam.replace("CAM_", "").lower(), stroke=PROBE_SERIES_COLORS[i], width=2)
+                    for i, cam in enumerate(CAMERA_NAMES)),
+                title="p(depth) at each camera's probe pixel", scales={"x": {"time": False}}, aspect=1.8)
+            c.depth_all_text = gui.add_markdown("")
+        with c.debug_panel.add_tab("Worst frames"):
+            c.worst_scan = gui.add_button("compute metrics of every keyframe of the scene")
+            c.worst_progress = gui.add_progress_bar(0.0, visible=False, animated=True)
+            c.worst_sort = gui.add_dropdown("sort by (worst first)", list(DEFAULT_TABLE_COLUMNS),
+                                            initial_value=DEFAULT_TABLE_COLUMNS[0])
+            c.worst_table = gui.add_markdown("not computed yet: press the button (runs the model on every keyframe)")
+            c.worst_jumps_folder = gui.add_folder("jump to", expand_by_default=True)
+        c.debug_panel.dock_left()
+        c.debug_panel.set_width(DEBUG_PANEL_WIDTH)
+        c.debug_panel.minimize()
 
     def _bind(self) -> None:
         c = self.c
@@ -190,26 +341,53 @@ class ClientView:
             h.on_update(lambda _: self._mark(probe=True))
         c.play.on_update(lambda _: self._mark())
         c.share.on_click(lambda _: self._share())
+        c.max_labels.on_update(lambda _: self._mark())
+        c.views.on_click(lambda e: self.apply_preset(CameraPreset(e.target.value)))
+        c.open_debug.on_click(lambda _: c.debug_panel.expand())
+        c.depth_camera.on_update(lambda _: self._mark())
+        c.worst_scan.on_click(lambda _: threading.Thread(target=self.scan_scene, daemon=True,
+                                                         name=f"worst-frames-{self.client.client_id}").start())
+        c.worst_sort.on_update(lambda _: self._show_worst())
         self.client.scene.on_pointer_event("click")(self._on_click)
+        self.apply_preset(INITIAL_PRESET)
+
+    def apply_preset(self, preset: CameraPreset) -> None:
+        """Move this tab's 3D camera to a preset pose (:data:`viewers.viser_scene.CAMERA_PRESETS`)."""
+        pose = CAMERA_PRESETS[preset]
+        cam = self.client.camera
+        with self.client.atomic():
+            cam.up_direction = pose.up
+            cam.position = pose.position
+            cam.look_at = pose.look_at
+            cam.fov = pose.fov
 
     def _on_click(self, event: Any) -> None:
-        """Depth probe by clicking the scene: the clicked ground point, seen by the most central camera."""
+        """Depth probe by clicking the scene: the clicked pixel of a camera image on its frustum, else the clicked
+        ground point seen by the most central camera. The depth-debugging view follows the probed camera."""
         frame = self.frame
         if frame is None or event.ray_origin is None or event.ray_direction is None:
             return
-        point = ray_ground_point(np.asarray(event.ray_origin), np.asarray(event.ray_direction))
-        if point is None:
-            return
-        picked = pick_camera_pixel(point, [(cam.name, cam.cam_to_ego, cam.intrinsic, cam.image.shape[:2])
-                                           for cam in frame.cameras])
-        if picked is None:
-            self._notify("depth probe", "no camera sees that point")
-            return
-        name, u, v = picked
+        origin, direction = np.asarray(event.ray_origin), np.asarray(event.ray_direction)
+        hit = frustum_pixel(origin, direction, frame.cameras) if self.c.toggles["cameras"].value else None
+        if hit is not None:  # a pixel of a camera image drawn on its frustum
+            name, u, v, _ = hit
+        else:  # the ground point, seen by the most central camera
+            point = ray_ground_point(origin, direction)
+            if point is None:
+                return
+            picked = pick_camera_pixel(point, [(cam.name, cam.cam_to_ego, cam.intrinsic, cam.image.shape[:2])
+                                               for cam in frame.cameras])
+            if picked is None:
+                self._notify("depth probe", "no camera sees that point")
+                return
+            name, u, v = picked
+        h, w = frame.cameras[0].image.shape[:2]
+        u, v = float(np.clip(u, 0, w - 1)), float(np.clip(v, 0, h - 1))
         with self.client.atomic():
             self.c.probe_camera.value = name
             self.c.probe_u.value = int(round(u))
             self.c.probe_v.value = int(round(v))
+            self.c.depth_camera.value = name
         self._mark(probe=True)
 
     def _mark(self, predict: bool = False, probe: bool = False) -> None:
@@ -249,10 +427,21 @@ class ClientView:
                     self._notify("grid refused", str(exc), "red")
                 self._last_refused = changed
                 self._set_grid_sliders(self._grids)
+                self._update_grid_text()
                 return
             with self._lock:
                 self._grids.update(changed)
+            self._update_grid_text()
         self._mark(predict=True)
+
+    def _update_grid_text(self) -> None:
+        """The accepted grid of each task in metres, beside its sliders."""
+        with self._lock:
+            grids = dict(self._grids)
+        for task, handle in self.c.grid_text.items():
+            text = grid_markdown(grids[task])
+            if handle.content != text:
+                handle.content = text
 
     def _set_grid_sliders(self, grids: dict[str, BEVGrid]) -> None:
         with self._grid_lock:
@@ -271,6 +460,7 @@ class ClientView:
             self._set_grid_sliders(self._trained)
             with self._lock:
                 self._grids = dict(self._trained)
+            self._update_grid_text()
         self._mark(predict=True)
 
     def _notify(self, title: str, body: str, color: str = "blue") -> None:
@@ -311,7 +501,8 @@ class ClientView:
                          overlays={o for o, h in c.overlays.items() if h.value}, map_mode=MapMode(c.map_mode.value),
                          show_pred=c.toggles["pred"].value, show_gt=c.toggles["gt"].value,
                          show_points=c.toggles["points"].value, show_cameras=c.toggles["cameras"].value,
-                         show_trajectories=c.toggles["trajectories"].value)
+                         show_trajectories=c.toggles["trajectories"].value, show_labels=c.toggles["labels"].value,
+                         max_labels=int(c.max_labels.value))
 
     def wait_idle(self, timeout: float = 60.0) -> bool:
         """Block until the refresh thread has handled every pending change (tests)."""
@@ -389,7 +580,11 @@ class ClientView:
             self._update_panels(view)
             if new_probe:
                 self._update_probe_plot()
+                if self.probe is not None:
+                    self._cam_uv[self.probe.camera] = (self.probe.u, self.probe.v)
             self._update_stats(view)
+            self._update_legend(frame, view)
+            self._update_depth_view(frame)
         self.client.flush()
         self.sent_at = time.perf_counter()
 
@@ -417,7 +612,7 @@ class ClientView:
             gt = f.gt_boxes if view.show_gt else None
             parts = self._panel_parts.get(cam.name)
             if parts is None or parts[0] is not cam or parts[1] != view.show_gt:
-                base = draw_boxes(cam.image, cam, gt, GT_BOX_COLOR) if gt is not None else cam.image
+                base = draw_boxes(cam.image, cam, gt, None, gt=True) if gt is not None else cam.image
                 parts = (cam, view.show_gt, depth_strip(cam), base)
                 self._panel_parts[cam.name] = parts
             self.c.camera_images[cam.name].image = camera_panel(cam, pred, gt, uv, strip=parts[2], base=parts[3])
@@ -444,15 +639,129 @@ class ClientView:
                 and self._stats_key[2] == key[2]:
             return
         self._stats_key = key
-        work = f.counters.get("work", {}) if isinstance(f.counters, dict) else {}
-        timings = " · ".join(f"{k} {v * 1000:.0f} ms" for k, v in f.timings.items())
-        iou = (" · ".join(f"{k} {v:.1f}" for k, v in f.map_iou.items()) if f.map_iou else "no GT")
-        warn = "**⚠ random weights: predictions are meaningless**  \n" if f.random_weights else ""
-        runs = work.get("decoder_runs", {})
-        self.c.stats.content = (
-            f"{warn}**{f.scene_name}** sample {f.index_in_scene} · {len(f.pred_boxes.above(view.score_threshold))} "
-            f"boxes  \nmap IoU: {iou}  \nthis update: images encoded {work.get('images_encoded', 0)}, decoder runs "
-            f"{', '.join(f'{t} {n}' for t, n in runs.items()) or 'none'}  \n{timings}")
+        self.c.stats.content = stats_markdown(f, view.score_threshold)
+
+    def _update_legend(self, frame: StudioFrame, view: ViewState) -> None:
+        """The legend panel follows what is visible; the timestep reads in seconds."""
+        keys = tuple(legend_keys(frame, view))
+        if keys != self._legend_key:
+            self.c.legend.content = legend_panel_html(keys)
+            self._legend_key = keys
+            self.last_sent.append("legend")
+        text = timestep_markdown(view.timestep)
+        if self.c.timestep_text.content != text:
+            self.c.timestep_text.content = text
+
+    def _update_depth_view(self, frame: StudioFrame) -> None:
+        """The depth-debugging tab: the chosen camera's four full-size pictures with colour bars, per-camera depth
+        metrics of the frame and the scene, the depth distribution at every camera's probe pixel."""
+        sums = frame_depth_sums(frame)
+        seen = self._seen_depth.setdefault(frame.scene_name, {})
+        seen[frame.sample_token] = sums
+        name = str(self.c.depth_camera.value)
+        cam = next((cm for cm in frame.cameras if cm.name == name), frame.cameras[0])
+        if self._depth_key is None or self._depth_key[0] is not cam:
+            panels = depth_debug_panels(cam)
+            for key, handle in self.c.depth_images.items():
+                img = panels.get(key)
+                handle.visible = img is not None
+                if img is not None:
+                    handle.image = img
+            self.last_sent.append("depth_panels")
+        rows = self._rows_cache.get(self._rows_key(frame.scene_name))
+        scene_sums = _sum_depth([r.depth for r in rows]) if rows else _sum_depth(seen.values())
+        n_scene = len(self._scene().sample_tokens)
+        where = (f"all {len(rows)} keyframes" if rows else f"{len(seen)} of {n_scene} keyframes seen so far")
+        metrics_key = (cam, tuple(sorted(seen)), rows is not None)
+        if self._depth_key is None or self._depth_key[0] is not cam or self._depth_key[1:] != metrics_key[1:]:
+            self.c.depth_metrics.content = (
+                f"**{cam.name}** · keyframe {frame.index_in_scene} · scene: {where}  \n"
+                + (depth_metrics_markdown(sums, scene_sums) if sums else "no GT depth in this dataset"))
+        self._depth_key = metrics_key
+        part = frame.part
+        if part is None:
+            return
+        all_key = (part, tuple(sorted(self._cam_uv.items())))
+        if self._depth_all_key is not None and self._depth_all_key[0] is part and self._depth_all_key[1:] == all_key[1:]:
+            return
+        h, w = frame.cameras[0].image.shape[:2]
+        series, notes = [], []
+        for name in CAMERA_NAMES:
+            u, v = self._cam_uv.get(name, ((w - 1) / 2.0, (h - 1) / 2.0))
+            p = part_probe(part, name, u, v)
+            series.append(p.probabilities.astype(np.float64))
+            gt = f", GT {p.gt_depth:.1f} m" if p.gt_depth is not None else ""
+            notes.append(f"| {name} | ({p.u:.0f}, {p.v:.0f}) | {p.expected_depth:.1f} | {p.entropy:.2f}{gt} |")
+        self.c.depth_all_plot.data = (np.asarray(part.bins, np.float64), *series)
+        self.c.depth_all_text.content = "\n".join(
+            ["| camera | pixel (u, v) | expected (m) | entropy (nats) |", "|---|---|---:|---:|"] + notes)
+        self._depth_all_key = all_key
+        self.last_sent.append("depth_probes")
+
+    # -- worst frames -----------------------------------------------------------------------------------------
+    def _rows_key(self, scene_name: str) -> tuple:
+        return (scene_name, self.current_request(), round(float(self.c.score.value), 2))
+
+    def scan_scene(self) -> list[FrameRow]:
+        """Metrics of every keyframe of the current scene (model on the worker, one frame at a time, progress
+        shown), cached per (scene, model switches, score threshold): a second request is instant."""
+        with self._scan_lock:
+            scene = self._scene()
+            key = self._rows_key(scene.name)
+            rows = self._rows_cache.get(key)
+            c = self.c
+            if rows is None:
+                request = key[1]
+                config = RowConfig(MatchConfig(score_threshold=key[2]))
+                c.worst_progress.visible = True
+                c.worst_scan.disabled = True
+                rows = []
+                try:
+                    for i, token in enumerate(scene.sample_tokens):
+                        c.worst_progress.value = 100.0 * i / len(scene.sample_tokens)
+                        c.worst_table.content = f"computing keyframe {i + 1} of {len(scene.sample_tokens)} ..."
+                        rows.append(frame_row(self.backend.frame(token, request), i, config))
+                finally:
+                    c.worst_scan.disabled = False
+                c.worst_progress.value = 100.0
+                c.worst_progress.visible = False
+                self._rows_cache[key] = rows
+                self.scans += 1
+            self.worst_rows = rows
+            cols = [col for col in available_columns(rows) if col not in ("sample", "time_s")]
+            if cols and list(c.worst_sort.options) != cols:
+                first = next((col for col in DEFAULT_TABLE_COLUMNS if col in cols), cols[0])
+                with self.client.atomic():
+                    c.worst_sort.options = cols
+                    c.worst_sort.value = first
+        self._show_worst()
+        self._mark()  # the scene depth metrics now cover every keyframe
+        return rows
+
+    def _show_worst(self) -> None:
+        """The table of the worst keyframes by the chosen column and one jump button per row."""
+        rows = self.worst_rows
+        if not rows:
+            return
+        column = str(self.c.worst_sort.value)
+        if column not in available_columns(rows):
+            return
+        c = self.c
+        with self.client.atomic():
+            c.worst_table.content = worst_frames_markdown(rows, column, WORST_JUMPS)
+            for b in c.worst_jumps:
+                b.remove()
+            c.worst_jumps = []
+            with c.worst_jumps_folder:
+                for r in worst_first(rows, column)[:WORST_JUMPS]:
+                    v = r.columns().get(column, float("nan"))
+                    b = self.client.gui.add_button(f"keyframe {r.index_in_scene} · {column} {v:.3g}")
+                    b.on_click(lambda _, i=r.index_in_scene: self.jump_to(i))
+                    c.worst_jumps.append(b)
+
+    def jump_to(self, index_in_scene: int) -> None:
+        """Show keyframe ``index_in_scene`` of the current scene."""
+        self.c.sample.value = int(index_in_scene)
 
     def view_score(self) -> float:
         return float(self.c.score.value)
@@ -472,10 +781,13 @@ class StudioViser:
     def __init__(self, backend: StudioBackend, host: str = "127.0.0.1", port: int = 8080) -> None:
         self.backend = backend
         self.server = viser.ViserServer(host=host, port=port, label="BEVerse Studio", verbose=False)
-        self.server.initial_camera.position = (-28.0, -22.0, 32.0)
-        self.server.initial_camera.look_at = (6.0, 0.0, 0.0)
-        self.server.initial_camera.up = (0.0, 0.0, 1.0)
+        pose = CAMERA_PRESETS[INITIAL_PRESET]  # a high chase view centred on the ego
+        self.server.initial_camera.position = pose.position
+        self.server.initial_camera.look_at = pose.look_at
+        self.server.initial_camera.up = pose.up
+        self.server.initial_camera.fov = pose.fov
         self.server.scene.set_up_direction("+z")
+        self.server.gui.configure_theme(control_width="medium", show_logo=False)
         self.clients: dict[int, ClientView] = {}
         self._lock = threading.Lock()
         self.server.on_client_connect(self._connect)

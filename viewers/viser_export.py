@@ -10,7 +10,7 @@ import threading
 import viser
 
 from viewers.frame import StudioFrame
-from viewers.viser_scene import SceneDrawer, ViewState
+from viewers.viser_scene import CAMERA_PRESETS, INITIAL_PRESET, SceneDrawer, ViewState
 
 _EXPORT_LOCK = threading.Lock()
 
@@ -20,9 +20,10 @@ def scene_html(frame: StudioFrame, view: ViewState) -> str:
     with _EXPORT_LOCK:
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
         try:
-            server.initial_camera.position = (-25.0, -25.0, 30.0)
-            server.initial_camera.look_at = (0.0, 0.0, 0.0)
-            server.initial_camera.up = (0.0, 0.0, 1.0)
+            pose = CAMERA_PRESETS[INITIAL_PRESET]
+            server.initial_camera.position = pose.position
+            server.initial_camera.look_at = pose.look_at
+            server.initial_camera.up = pose.up
             SceneDrawer(server.scene).draw(frame, view)
             return server.scene.as_html()
         finally:

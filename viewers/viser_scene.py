@@ -7,7 +7,9 @@ is only hidden (its content is brought up to date when it is shown again). A gri
 re-sends that task's nodes only; a layer toggle sends one visibility message.
 
 Scene tree (ego frame, +z up): ``/ego/car``, ``/grid``, ``/cameras/<CAM>`` (frustum + image), ``/boxes/pred``
-(wireframes, ``/boxes/pred/labels/<i>``, ``/boxes/pred_velocity``), ``/boxes/gt``, ``/lss/points``,
+(solid wireframes in class colours, at most ``ViewState.max_labels`` labels ``/boxes/pred/labels/<i>`` chosen by
+:func:`viewers.legend.label_selection`, ``/boxes/pred_velocity``), ``/boxes/gt`` (dashed, GT class colours:
+:func:`viewers.legend.gt_class_colors`), ``/lss/points``,
 ``/bev/<layer>`` (textured ground planes), ``/motion/trajectories`` and ``/motion/now``, ``/probe/ray`` and
 ``/probe/gt``.
 
@@ -22,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from beverse.config import CLASS_NAMES
-from viewers.colors import GT_BOX_COLOR, class_colors, colormap, instance_colors
+from viewers import legend as lg
+from viewers.colors import class_colors, colormap, instance_colors
 from viewers.ego_car import ego_car_glb
 from viewers.frame import FRAME_LAYERS, TIME_LAYERS, BevLayer, Boxes, DepthProbe, StudioFrame
 from viewers.geometry3d import box_edge_segments, matrix_to_wxyz
@@ -35,7 +37,12 @@ LAYER_HEIGHT: dict[BevLayer, float] = {l: 0.02 + 0.02 * i for i, l in enumerate(
 CONTINUOUS_ALPHA = 170
 CAMERA_FRUSTUM_SCALE = 1.2
 MIN_SPEED = 0.2  # m/s: slower boxes get no velocity arrow
-MAX_LABELS = 60
+MAX_LABELS = 8
+"""Default number of box labels (top-N by score near the ego, :func:`viewers.legend.label_selection`)."""
+LABEL_MAX_DISTANCE_M = 40.0
+"""Boxes farther than this from the ego (x, y) get no label."""
+LABEL_MIN_SEPARATION_M = 4.0
+"""Two labelled boxes are at least this far apart (x, y): labels never pile up."""
 
 
 class MapMode(str, enum.Enum):
@@ -80,6 +87,8 @@ class ViewState:
     show_points: bool = True
     show_cameras: bool = True
     show_trajectories: bool = True
+    show_labels: bool = True
+    max_labels: int = MAX_LABELS
     point_size: float = 0.12
 
     def visible_layers(self) -> set[BevLayer]:
@@ -132,6 +141,90 @@ def _same(a: Any, b: Any) -> bool:
     if isinstance(a, (int, float, str, bool, type(None), enum.Enum)) and type(a) is type(b):
         return a == b
     return False
+
+
+def gt_box_dashes(gt: Boxes) -> tuple[np.ndarray, np.ndarray]:
+    """GT wireframes as dashes (:data:`viewers.legend.GT_DASH_M`): ``[m, 2, 3]`` ego metres and the box of each."""
+    segs = box_edge_segments(gt.centers, gt.sizes, gt.yaw).reshape(-1, 2, 3)
+    return lg.dashed_segments(segs, *lg.GT_DASH_M, owner=np.repeat(np.arange(len(gt)), 12))
+
+
+def legend_keys(frame: StudioFrame | None, view: ViewState) -> list[str]:
+    """The legends of what ``view`` shows of ``frame`` (keys of :func:`viewers.legend.all_legends`, display order):
+    box sets, the visible BEV layers, lifted points, the probe ray."""
+    keys: list[str] = []
+    if view.show_pred:
+        keys.append("pred_boxes")
+    if view.show_gt and (frame is None or frame.gt_boxes is not None):
+        keys.append("gt_boxes")
+    visible = view.visible_layers()
+    keys += [layer.value for layer in BevLayer if layer in visible and (frame is None or layer in frame.bev)]
+    if view.show_points:
+        keys.append("lifted_points")
+    keys.append("probe_ray")
+    return keys
+
+
+class CameraPreset(str, enum.Enum):
+    """Where the 3D camera looks from (buttons of the GUI)."""
+
+    TOP_DOWN = "top-down BEV"
+    FOLLOW_EGO = "follow ego"
+    DRIVER = "driver's view"
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """A viser camera pose in the ego frame: ``position``, ``look_at`` (metres), ``up`` and vertical ``fov``
+    (radians)."""
+
+    position: tuple[float, float, float]
+    look_at: tuple[float, float, float]
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    fov: float = float(np.radians(50.0))
+
+
+CAMERA_PRESETS: dict[CameraPreset, CameraPose] = {
+    # straight down on the ego (forward = up in the picture: "up" is +x), the 60 m x 30 m map grid in view
+    CameraPreset.TOP_DOWN: CameraPose((6.0, 0.0, 62.0), (6.0, 0.0, 0.0), (1.0, 0.0, 0.0)),
+    # a high chase view behind the ego, looking ahead
+    CameraPreset.FOLLOW_EGO: CameraPose((-20.0, 0.0, 22.0), (10.0, 0.0, 0.0)),
+    # from the driver's seat, looking down the road
+    CameraPreset.DRIVER: CameraPose((1.2, 0.35, 1.5), (30.0, 0.35, 0.5), fov=float(np.radians(70.0))),
+}
+"""Poses of the presets; the first view of a tab is :data:`INITIAL_PRESET`."""
+INITIAL_PRESET = CameraPreset.FOLLOW_EGO
+
+
+def frustum_pixel(origin: np.ndarray, direction: np.ndarray, cameras: Any, scale: float = 0.0
+                  ) -> tuple[str, float, float, float] | None:
+    """Which camera image drawn on a frustum (``SceneDrawer``: ``scale`` = :data:`CAMERA_FRUSTUM_SCALE`) a click
+    ray (ego ``origin [3]``, ``direction [3]``) hits first, and where: ``(camera, u, v, distance)`` with ``u, v``
+    network-input pixels; None when it hits no image. viser draws a frustum of vertical ``fov`` and ``aspect`` with
+    its image plane at camera depth ``z = scale / cbrt(tan(fov/2)^2 aspect / 3)`` (half height ``tan(fov/2) z``,
+    OpenCV axes: x right, y down)."""
+    scale = scale or CAMERA_FRUSTUM_SCALE
+    o, d = np.asarray(origin, np.float64), np.asarray(direction, np.float64)
+    best = None
+    for cam in cameras:
+        h, w = cam.image.shape[:2]
+        t_half = float(np.tan(np.arctan2(h / 2.0, cam.intrinsic[1, 1])))
+        aspect = w / h
+        z = scale / np.cbrt(t_half * t_half * aspect / 3.0)
+        rot, pos = np.asarray(cam.cam_to_ego[:3, :3], np.float64), np.asarray(cam.cam_to_ego[:3, 3], np.float64)
+        oc, dc = rot.T @ (o - pos), rot.T @ d  # the ray in the camera's axes
+        if abs(dc[2]) < 1e-9:
+            continue
+        t = (z - oc[2]) / dc[2]
+        if t <= 0:
+            continue
+        hit = oc + t * dc
+        fx, fy = hit[0] / (t_half * aspect * z), hit[1] / (t_half * z)  # -1..1 across the plane
+        if abs(fx) > 1 or abs(fy) > 1:
+            continue
+        if best is None or t < best[3]:
+            best = (cam.name, float((fx + 1) / 2 * w - 0.5), float((fy + 1) / 2 * h - 0.5), float(t))
+    return best
 
 
 _NO_SEGMENT = np.zeros((1, 2, 3), np.float32)
@@ -267,14 +360,14 @@ class SceneDrawer:
     def _draw_gt(self, frame: StudioFrame, part: Any, view: ViewState) -> None:
         gt = frame.gt_boxes if frame.gt_boxes is not None else Boxes.empty()
         if view.show_gt and self._stale("gt", part):
-            segs = box_edge_segments(gt.centers, gt.sizes, gt.yaw)
-            self._segments("/boxes/gt", segs.reshape(-1, 2, 3), GT_BOX_COLOR, 1.5, True)
+            segs, owner = gt_box_dashes(gt)
+            self._segments("/boxes/gt", segs, _segment_colors(lg.gt_class_colors(gt.labels[owner])), 1.5, True)
             self._done("gt", part)
         else:
             self._visible("/boxes/gt", view.show_gt and len(gt) > 0)
 
     def _draw_pred(self, frame: StudioFrame, det: Any, view: ViewState) -> None:
-        key = (det, float(view.score_threshold))
+        key = (det, float(view.score_threshold), view.show_labels, int(view.max_labels))
         if not view.show_pred:
             for name in ("/boxes/pred", "/boxes/pred_velocity"):
                 self._visible(name, False)
@@ -289,11 +382,11 @@ class SceneDrawer:
         self._segments("/boxes/pred", segs, _segment_colors(cols), 2.5, True)
         vsegs, owner = velocity_segments(pred)
         self._segments("/boxes/pred_velocity", vsegs, _segment_colors(class_colors(pred.labels[owner])), 2.0, True)
-        order = np.argsort(-pred.scores)[:MAX_LABELS]
+        order = (lg.label_selection(pred.centers, pred.scores, view.max_labels, LABEL_MAX_DISTANCE_M,
+                                    LABEL_MIN_SEPARATION_M) if view.show_labels else np.zeros(0, np.int64))
         for k, i in enumerate(order):
             top = pred.centers[i] + np.array([0, 0, pred.sizes[i, 2] / 2 + 0.3], np.float32)
-            name = CLASS_NAMES[int(pred.labels[i])] if 0 <= int(pred.labels[i]) < len(CLASS_NAMES) else "?"
-            text, pos = f"{name} {pred.scores[i]:.2f}", tuple(float(x) for x in top)
+            text, pos = lg.box_label(int(pred.labels[i]), float(pred.scores[i])), tuple(float(x) for x in top)
             if k < len(self._labels):
                 h = self._labels[k]
                 h.text, h.position, h.visible = text, pos, True
