@@ -11,6 +11,13 @@
 ``OUT/metrics.json`` = ``{"det": {mAP, NDS, mATE, mASE, mAOE, mAVE, mAAE}, "map": {divider, ped_crossing,
 boundary, mIoU}, "motion": {iou_short, iou_long, vpq_short, vpq_long}}``, printed as a table too.
 
+The model runs through the one streamed forward (:class:`beverse.streaming.StreamingForward`) when the items
+name their input frames (``meta["frame_tokens"]``: :class:`beverse.data.dataset.BEVerseDataset` in evaluation
+mode) and the dataset is not augmented: walking a scene's keyframes in order, each input frame's 6 images are
+encoded once and its BEV is reused by the next keyframes (6 images per keyframe, not 18), with the same outputs as
+``model(batch)`` (``tests/test_pipeline_eval.py``). ``--recompute`` (``streamed=False``) runs ``model(batch)`` on
+all S x 6 images of every keyframe instead.
+
 The devkit evaluates whole scenes (it checks that the predictions cover exactly the samples of its split), so the
 detection metrics are computed on a custom split made of the scenes whose samples were all evaluated, through a
 temporary view of the dataroot (symbolic links plus a ``splits.json``); the dataroot itself is not modified.
@@ -36,6 +43,7 @@ from tqdm import tqdm
 from beverse import cli_args
 from beverse.batch import (HAS_INVALID_FRAME, META, MOTION_INSTANCE, MOTION_SEGMENTATION, SEMANTIC_INDICES, collate,
                            to_device)
+from beverse.cache import ByteLRU
 from beverse.config import PRESETS, BEVerseConfig, get_config
 from beverse.data.dataset import BEVerseDataset
 from beverse.data.motion_labels import aligned_motion_labels
@@ -48,6 +56,7 @@ from beverse.metrics.motion import MotionMetrics
 from beverse.postprocess.detection import decode_detections, ego_to_lidar, to_nuscenes_results
 from beverse.postprocess.motion import motion_postprocess
 from beverse.postprocess.semantic_map import semantic_indices
+from beverse.streaming import StreamingForward
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_CHECKPOINT = REPO_ROOT / "sample_data" / "checkpoints" / "nano.pth"
@@ -59,6 +68,9 @@ METRICS_FILE = "metrics.json"
 DET_EVAL_DIR = "det_eval"
 DEVKIT_LOG = "devkit.log"
 """What the devkit prints (its per-class table) goes to ``OUT/det_eval/devkit.log``."""
+STREAM_CACHE_BYTES = 256 << 20
+"""Byte budget of the streamed eval's per-frame cache (the past frames of the next keyframes: Tiny holds ~7 MB a
+frame, so ~36 frames; least recently used dropped first)."""
 EVAL_SPLIT_NAME = "beverse_eval"
 """Name of the custom devkit split written into the temporary dataroot view."""
 
@@ -87,6 +99,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=cli_args.positive_int, default=1)
     parser.add_argument("--workers", type=cli_args.non_negative_int, default=0)
     parser.add_argument("--threads", type=cli_args.int_at_least(1, 1024), default=None, help="torch CPU threads")
+    parser.add_argument("--recompute", action="store_true",
+                        help="run every keyframe's S x 6 images through the model instead of the streamed forward "
+                             "(same metrics, about S times the image-encoder work)")
     add_runtime_arguments(parser)
 
 
@@ -250,11 +265,29 @@ def _finite_or_none(value: Any) -> float | None:
 # ---------------------------------------------------------------------------------------------------------------
 # The evaluation
 # ---------------------------------------------------------------------------------------------------------------
+def streamable(dataset: Dataset) -> bool:
+    """Whether a dataset's items may be streamed: not augmented (a :class:`torch.utils.data.Subset` is looked
+    through). Each batch must also name its input frames (:func:`_names_frames`)."""
+    while isinstance(dataset, Subset):
+        dataset = dataset.dataset
+    return not bool(getattr(dataset, "train", False))
+
+
+def _names_frames(batch: Mapping[str, Any]) -> bool:
+    metas = batch.get(META) or []
+    return bool(metas) and all(isinstance(m, Mapping) and m.get("frame_tokens") for m in metas)
+
+
 def evaluate(cfg: BEVerseConfig, model: nn.Module, dataset: Dataset, out_dir: str | Path, *,
              collate_fn: Callable[[list[Any]], Any] | None = None, batch_size: int = 1, workers: int = 0,
-             limit: int | None = None, verbose: bool = True) -> dict[str, dict[str, float | None]]:
+             limit: int | None = None, verbose: bool = True, streamed: bool = True,
+             stream: StreamingForward | None = None) -> dict[str, dict[str, float | None]]:
     """Run ``model`` over ``dataset`` (first ``limit`` samples), write ``results_nusc.json`` and ``metrics.json``
     into ``out_dir`` and return the metrics dict (see the module docstring).
+
+    ``streamed``: batches whose metas name their input frames go through ``stream`` (default: a
+    :class:`beverse.streaming.StreamingForward` of ``model`` with a :data:`STREAM_CACHE_BYTES` cache), the others
+    through ``model(batch)``; False: every batch through ``model(batch)``.
 
     Under ``torchrun`` (an initialised process group of W processes) each process evaluates its contiguous shard
     (:func:`beverse.distributed.shard_indices`), the accumulators are gathered and merged on rank 0, which alone
@@ -270,10 +303,16 @@ def evaluate(cfg: BEVerseConfig, model: nn.Module, dataset: Dataset, out_dir: st
     acc = EvalAccumulator(cfg)
     head = cfg.head
     model.eval()
+    if streamed and streamable(dataset) and stream is None:
+        stream = StreamingForward(model, ByteLRU(STREAM_CACHE_BYTES))
     with torch.no_grad():
         for batch in tqdm(loader, desc=f"eval {cfg.name}" + (f" [rank {rank}/{world_size}]" if world_size > 1 else ""),
                           disable=not verbose, dynamic_ncols=True):
-            outputs = model(to_device(batch, device)).outputs
+            inputs = to_device(batch, device)
+            if streamed and stream is not None and _names_frames(batch):
+                outputs = stream.forward_batch(inputs).outputs
+            else:
+                outputs = model(inputs).outputs
             if head.det is not None:
                 acc.add_detections(outputs["3dod"], batch[META])
             if head.map is not None:
@@ -328,7 +367,7 @@ def main(args: argparse.Namespace) -> int:
               + (f", rank {info.rank} of {info.world_size}" if info.distributed else ""), file=sys.stderr)
         dataset = BEVerseDataset(args.dataroot, version, cfg, args.split, train=False)
         evaluate(cfg, loaded.model, dataset, args.out, batch_size=args.batch_size, workers=args.workers,
-                 limit=args.limit, verbose=info.is_main)
+                 limit=args.limit, verbose=info.is_main, streamed=not args.recompute)
     finally:
         teardown_distributed()
     return 0
