@@ -16,6 +16,10 @@ identical to a one-process run:
 Wiring (evaluation): shard ``range(len(dataset))`` with :func:`shard_indices`, run the model on the ``Subset``,
 collect ``(index, per-sample result)`` pairs (or an accumulator that can be merged), :func:`gather_to_main`, and on
 rank 0 :func:`merge_in_order` then compute the metrics as today.
+
+Wiring (recording, ``torchrun ... -m beverse record --split NAME --out DIR``): :func:`shard_groups` over the
+keyframe counts of the scenes, each process writes its scenes' ``DIR/<scene>.rrd``, and :func:`gather_to_main`
+brings what each wrote (and what failed) to rank 0 for the summary (:mod:`viewers.record_cli`).
 """
 from __future__ import annotations
 
@@ -88,7 +92,7 @@ def merge_in_order(parts: Iterable[Iterable[tuple[int, T]]]) -> list[T]:
     return [item for _, item in pairs]
 
 
-# Process placement under torchrun (training and evaluation)
+# Process placement under torchrun (training, evaluation, recording)
 @dataclass(frozen=True)
 class DistInfo:
     """Process placement: ``rank`` of ``world_size`` processes, ``device`` of this process."""

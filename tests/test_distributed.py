@@ -30,6 +30,13 @@ def test_shard_groups_balanced_and_disjoint():
         shard_groups(sizes, 2, 2)
 
 
+def test_shard_groups_one_big_group_alone_and_more_ranks_than_groups():
+    # 3 -> r0; then r1 is the least loaded for each of the three 1s (1, 2, 3 <= 3)
+    assert [shard_groups([3, 1, 1, 1], r, 2) for r in range(2)] == [[0], [1, 2, 3]]
+    assert [shard_groups([5, 2], r, 3) for r in range(3)] == [[0], [1], []]
+    assert [shard_groups([], r, 2) for r in range(2)] == [[], []]
+
+
 def test_merge_in_order_refuses_duplicates():
     assert merge_in_order([[(2, "c"), (0, "a")], [(1, "b")]]) == ["a", "b", "c"]
     with pytest.raises(ValueError, match="index 1"):
