@@ -17,6 +17,16 @@ So a grid change re-runs one task's sampler, decoder and post-processing; a new 
 then each task once; display settings (score threshold, layers, timestep) never reach the pipeline. The depth probe
 is read from the cached camera part (no model call). The model side is :class:`beverse.streaming.StreamingForward`.
 
+Overlap (``overlap=True``, the default). The post-processing of a new frame is numpy and small-tensor Python work
+that leaves the second core idle while it runs, and the model's convolutions release the GIL. So :meth:`frame`
+hands the pure builders (:func:`viewers.frame_builder.camera_part`, :func:`viewers.frame_builder.task_layer`) to one
+helper thread as soon as their inputs exist: the camera part (frustum geometry, lifted points, GT depth maps,
+de-normalised images) is built while the temporal model and the task decoders run, and each task's
+post-processing (detection NMS, map colouring, motion instances) while the next task's decoder runs. The builders
+are the same functions on the same inputs, so the pieces are identical to a sequential run (tested); the cache is
+touched by the calling thread only. Timings of the helper's work are still reported under ``postprocess`` (they
+overlap the model stages, so the stage times may add up to more than the total).
+
 Used by the studio session (``app.session``), ``beverse record`` and ``beverse bench studio``. One thread at a time
 (the studio's model worker). ``cancelled`` is checked at every stage boundary (:class:`Cancelled` is raised).
 """
@@ -24,8 +34,10 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable, Hashable, Mapping, Protocol
+from typing import Any, Callable, Hashable, Mapping, Protocol, TypeVar
 
 import torch
 
@@ -36,6 +48,10 @@ from beverse.streaming import StageClock, StreamingForward, TemporalInputs, fram
 from viewers.backend import FrameRequest, SceneSummary
 from viewers.frame import CameraPart, DepthProbe, StudioFrame, TaskLayer
 from viewers.frame_builder import FrameOptions, SampleContext, camera_part, compose_frame, part_probe, task_layer
+
+
+T = TypeVar("T")
+HELPER_THREAD = "beverse-frame"
 
 
 class Kind(enum.Enum):
@@ -73,7 +89,8 @@ class FramePipeline:
     def __init__(self, model: BEVerse, source: Source, cache: ByteLRU | None = None,
                  cache_bytes: int = DEFAULT_CACHE_BYTES, options: FrameOptions = FrameOptions(),
                  random_weights: bool = False,
-                 autocast: Callable[[], contextlib.AbstractContextManager] | None = None) -> None:
+                 autocast: Callable[[], contextlib.AbstractContextManager] | None = None,
+                 overlap: bool = True) -> None:
         self.model = model.eval()
         self.source = source
         self.cache = cache if cache is not None else ByteLRU(cache_bytes)
@@ -82,6 +99,48 @@ class FramePipeline:
         self.stream = StreamingForward(model, self.cache, autocast=autocast)
         self.counters = PipelineCounters(layers_built={t: 0 for t in self.stream.tasks})
         self.cancelled: Callable[[], bool] = lambda: False
+        self.overlap = overlap
+        self._helper: ThreadPoolExecutor | None = None
+        self._helper_lock = threading.Lock()
+
+    # -- the helper thread (see "Overlap" in the module docstring) --------------------------------------------
+    def _submit(self, fn: Callable[..., T], *args: Any) -> "Future[T]":
+        """``fn(*args)`` on the helper thread (inline, as a finished future, when ``overlap`` is off)."""
+        if not self.overlap:
+            done: Future = Future()
+            try:
+                done.set_result(fn(*args))
+            except BaseException as exc:  # re-raised by result(), as the helper's would be
+                done.set_exception(exc)
+            return done
+        with self._helper_lock:
+            if self._helper is None:
+                self._helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix=HELPER_THREAD)
+            return self._helper.submit(fn, *args)
+
+    def close(self) -> None:
+        """Stop the helper thread (after its queued work); the pipeline makes a new one if used again."""
+        with self._helper_lock:
+            helper, self._helper = self._helper, None
+        if helper is not None:
+            helper.shutdown(wait=True)
+
+    @staticmethod
+    def _timed(fn: Callable[..., T], timings: dict[str, float] | None, name: str) -> Callable[..., T]:
+        """``fn`` timed into its own dict (the helper never writes the caller's), merged by :meth:`_merge`."""
+        own: dict[str, float] = {}
+
+        def run(*args: Any) -> T:
+            with StageClock(own if timings is not None else None, name):
+                return fn(*args)
+        run.timings = own  # type: ignore[attr-defined]
+        return run
+
+    @staticmethod
+    def _merge(timings: dict[str, float] | None, job: Callable[..., Any]) -> None:
+        if timings is not None:
+            for k, v in getattr(job, "timings", {}).items():
+                timings[k] = timings.get(k, 0.0) + v
 
     # -- configuration ----------------------------------------------------------------------------------------
     @property
@@ -115,50 +174,92 @@ class FramePipeline:
 
     def camera_part(self, token: str, timings: dict[str, float] | None = None) -> CameraPart:
         """The per-sample part of ``token`` (its frames' BEVs are computed on the way and stay cached)."""
-        def build() -> CameraPart:
-            item, frames = self._inputs(token, timings)
-            self.boundary("image encoder")
-            depth, _ = self.stream.lift(frames[-1], timings)
-            bev_frames = torch.stack([self.stream.bev_frame(f, timings) for f in frames])[None]
-            self.boundary("camera part")
-            scene, index = self.source.locate(token)
-            with StageClock(timings, "postprocess"):
-                part = camera_part(self.model, item, depth, bev_frames, SampleContext(scene.name, index),
-                                   self.options, self.random_weights)
-            self.counters.camera_parts_built += 1
-            return part
-        return self.cache.cached((Kind.CAMERA_PART, token), build)
+        return self._finish_part(token, self._start_part(token, timings), timings)
+
+    def _start_part(self, token: str, timings: dict[str, float] | None) -> CameraPart | tuple[Future, Callable]:
+        """The cached camera part, or its model inputs computed here and its build handed to the helper."""
+        hit = self.cache.get((Kind.CAMERA_PART, token))
+        if hit is not None:
+            return hit
+        item, frames = self._inputs(token, timings)
+        self.boundary("image encoder")
+        depth, _ = self.stream.lift(frames[-1], timings)
+        bev_frames = torch.stack([self.stream.bev_frame(f, timings) for f in frames])[None]
+        self.boundary("camera part")
+        scene, index = self.source.locate(token)
+        job = self._timed(camera_part, timings, "postprocess")
+        return self._submit(job, self.model, item, depth, bev_frames, SampleContext(scene.name, index),
+                            self.options, self.random_weights), job
+
+    def _finish_part(self, token: str, started: CameraPart | tuple[Future, Callable],
+                     timings: dict[str, float] | None) -> CameraPart:
+        if isinstance(started, CameraPart):
+            return started
+        future, job = started
+        part = future.result()
+        self._merge(timings, job)
+        self.counters.camera_parts_built += 1
+        self.cache.put((Kind.CAMERA_PART, token), part)
+        return part
+
+    @staticmethod
+    def _layer_key(token: str, task: str, grid: BEVGrid, align: bool, temporal: bool) -> Hashable:
+        return (Kind.LAYER, token, task, grid, bool(align), bool(temporal))
+
+    def _start_layer(self, token: str, task: str, grid: BEVGrid, align: bool, temporal: bool,
+                     timings: dict[str, float] | None) -> TaskLayer | tuple[Future, Callable]:
+        """The cached layer, or the task's decoder run here and its post-processing handed to the helper."""
+        hit = self.cache.get(self._layer_key(token, task, grid, align, temporal))
+        if hit is not None:
+            return hit
+        item, frames = self._inputs(token, timings)
+        self.boundary("temporal model")
+        present = self.stream.present(token, frames, TemporalInputs.of_item(item), align, temporal, timings)
+        self.boundary(f"{task} decoder")
+        output = self.stream.head(token, present, task, grid, align, temporal, timings, cache_outputs=False)
+        self.boundary(f"{task} post-processing")
+        job = self._timed(task_layer, timings, "postprocess")
+        return self._submit(job, self.model, task, output, grid, item), job
+
+    def _finish_layer(self, token: str, task: str, grid: BEVGrid, align: bool, temporal: bool,
+                      started: TaskLayer | tuple[Future, Callable], timings: dict[str, float] | None) -> TaskLayer:
+        if isinstance(started, TaskLayer):
+            return started
+        future, job = started
+        layer = future.result()
+        self._merge(timings, job)
+        self.counters.layers_built[task] = self.counters.layers_built.get(task, 0) + 1
+        self.cache.put(self._layer_key(token, task, grid, align, temporal), layer)
+        return layer
 
     def layer(self, token: str, task: str, grid: BEVGrid, align: bool = True, temporal: bool = True,
               timings: dict[str, float] | None = None) -> TaskLayer:
         """One task's layer of ``token`` on ``grid`` (grid sampler, decoder, post-processing), cached."""
-        key: Hashable = (Kind.LAYER, token, task, grid, bool(align), bool(temporal))
-
-        def build() -> TaskLayer:
-            item, frames = self._inputs(token, timings)
-            self.boundary("temporal model")
-            present = self.stream.present(token, frames, TemporalInputs.of_item(item), align, temporal, timings)
-            self.boundary(f"{task} decoder")
-            output = self.stream.head(token, present, task, grid, align, temporal, timings, cache_outputs=False)
-            self.boundary(f"{task} post-processing")
-            with StageClock(timings, "postprocess"):
-                layer = task_layer(self.model, task, output, grid, item)
-            self.counters.layers_built[task] = self.counters.layers_built.get(task, 0) + 1
-            return layer
-        return self.cache.cached(key, build)
+        started = self._start_layer(token, task, grid, align, temporal, timings)
+        return self._finish_layer(token, task, grid, align, temporal, started, timings)
 
     def layers(self, token: str, request: FrameRequest, timings: dict[str, float] | None = None
                ) -> dict[str, TaskLayer]:
+        """Every task's layer; each task's post-processing overlaps the next task's decoder."""
         grids = self.grids(request)
-        return {task: self.layer(token, task, grids[task], request.align, request.temporal, timings)
-                for task in self.tasks}
+        started = [(task, self._start_layer(token, task, grids[task], request.align, request.temporal, timings))
+                   for task in self.tasks]
+        return {task: self._finish_layer(token, task, grids[task], request.align, request.temporal, s, timings)
+                for task, s in started}
 
     def frame(self, token: str, request: FrameRequest = FrameRequest(), timings: dict[str, float] | None = None,
               counters: Mapping[str, object] | None = None) -> StudioFrame:
         """The whole frame of ``token`` for ``request`` (pieces from the cache where possible)."""
         self.boundary("sample")
-        part = self.camera_part(token, timings)
-        layers = self.layers(token, request, timings)
+        started = self._start_part(token, timings)  # its build overlaps the temporal model and the decoders
+        try:
+            layers = self.layers(token, request, timings)
+        except BaseException:
+            if not isinstance(started, CameraPart):  # cancelled: keep the part already being built
+                with contextlib.suppress(Exception):
+                    self._finish_part(token, started, timings)
+            raise
+        part = self._finish_part(token, started, timings)
         return compose_frame(part, layers, timings, counters)
 
     def probe(self, token: str, camera: str, u: float, v: float) -> DepthProbe:
