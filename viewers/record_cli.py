@@ -31,7 +31,12 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import TYPE_CHECKING, Iterator, Sequence
+
+if TYPE_CHECKING:
+    from beverse.config import BEVerseConfig
+    from beverse.data.dataset import BEVerseDataset
+    from beverse.distributed import DistInfo
 
 DEFAULT_DATAROOT = Path("sample_data")
 DEFAULT_VERSION = "v1.0-mini"
@@ -324,7 +329,11 @@ def main(args: argparse.Namespace) -> int:
         teardown_distributed()
 
 
-def _record(args, cfg, checkpoint, info, dataset, jobs: list[SceneJob], out: Path, many: bool) -> int:
+def _record(args: argparse.Namespace, cfg: BEVerseConfig, checkpoint: Path | None, info: DistInfo,
+            dataset: BEVerseDataset, jobs: list[SceneJob], out: Path, many: bool) -> int:
+    """Load the model on this process's device, record ``jobs`` (one scene, or this rank's shard of many) and
+    report: the one file written, or on rank 0 the summary of every process (seconds: from rank 0's start of
+    recording, after its model load, until every process is done)."""
     import torch
 
     from beverse.checkpoint import CheckpointError
