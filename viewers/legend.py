@@ -515,9 +515,13 @@ def legend_html(legend: Legend) -> str:
     if legend.bar is not None:
         b = legend.bar
         stops = ", ".join(f"{_hex(c)} {100.0 * i / 10:.0f}%" for i, c in enumerate(b.colors(np.linspace(b.vmin, b.vmax, 11))))
-        ticks = " ".join(_tick_text(t) for t in b.ticks)
+        span = max(b.vmax - b.vmin, 1e-12)
+        ticks = "".join(f'<span style="position:absolute;left:{100.0 * (t - b.vmin) / span:.1f}%;'
+                        f'transform:translateX(-{100.0 * (t - b.vmin) / span:.0f}%)">{html.escape(_tick_text(t))}</span>'
+                        for t in b.ticks)
         parts.append(f'<div style="height:10px;background:linear-gradient(to right, {stops});border:1px solid #aaa">'
-                     f"</div><span>{html.escape(ticks)} {html.escape(b.unit)}</span>")
+                     f'</div><div style="position:relative;height:14px;font-size:11px">{ticks}</div>'
+                     f'<span style="color:#444">{html.escape(b.label)} ({html.escape(b.unit)})</span>')
     if legend.wheel is not None:
         ok, png = cv2.imencode(".png", legend.wheel.image(64)[..., ::-1])
         assert ok

@@ -345,7 +345,7 @@ class ClientView:
         c.views.on_click(lambda e: self.apply_preset(CameraPreset(e.target.value)))
         c.open_debug.on_click(lambda _: c.debug_panel.expand())
         c.depth_camera.on_update(lambda _: self._mark())
-        c.worst_scan.on_click(lambda _: threading.Thread(target=self.scan_scene, daemon=True,
+        c.worst_scan.on_click(lambda _: threading.Thread(target=self._scan_in_background, daemon=True,
                                                          name=f"worst-frames-{self.client.client_id}").start())
         c.worst_sort.on_update(lambda _: self._show_worst())
         self.client.scene.on_pointer_event("click")(self._on_click)
@@ -720,6 +720,7 @@ class ClientView:
                     for i, token in enumerate(scene.sample_tokens):
                         c.worst_progress.value = 100.0 * i / len(scene.sample_tokens)
                         c.worst_table.content = f"computing keyframe {i + 1} of {len(scene.sample_tokens)} ..."
+                        self.client.flush()  # this thread is not viser's: send the progress now
                         rows.append(frame_row(self.backend.frame(token, request), i, config))
                 finally:
                     c.worst_scan.disabled = False
@@ -737,6 +738,14 @@ class ClientView:
         self._show_worst()
         self._mark()  # the scene depth metrics now cover every keyframe
         return rows
+
+    def _scan_in_background(self) -> None:
+        try:
+            self.scan_scene()
+        except Exception as exc:  # keep the tab alive; say what failed
+            log.exception("worst-frames scan failed")
+            self._notify("worst frames", f"{type(exc).__name__}: {exc}", "red")
+            self.client.flush()
 
     def _show_worst(self) -> None:
         """The table of the worst keyframes by the chosen column and one jump button per row."""
@@ -758,6 +767,7 @@ class ClientView:
                     b = self.client.gui.add_button(f"keyframe {r.index_in_scene} · {column} {v:.3g}")
                     b.on_click(lambda _, i=r.index_in_scene: self.jump_to(i))
                     c.worst_jumps.append(b)
+        self.client.flush()
 
     def jump_to(self, index_in_scene: int) -> None:
         """Show keyframe ``index_in_scene`` of the current scene."""
