@@ -111,3 +111,38 @@ def test_helper_errors_reach_the_caller_and_cancellation_keeps_the_part(setup, m
         assert pipe.counters.camera_parts_built == 2 and frame.part is not None and len(frame.layers) == 3
     finally:
         pipe.close()
+
+
+def test_new_images_decode_on_two_threads_into_the_same_item(setup, monkeypatch):
+    """Evaluation mode decodes a keyframe's new images on the decode threads; the item equals one decoded in the
+    caller (an inline executor), tensor for tensor."""
+    import beverse.data.dataset as dataset_module
+    from concurrent.futures import Future
+
+    model, _ = setup
+    where: list[str] = []
+    real = dataset_module.load_image
+
+    def spy(path):
+        where.append(threading.current_thread().name)
+        return real(path)
+    monkeypatch.setattr(dataset_module, "load_image", spy)
+
+    def fresh():
+        return BEVerseDataset(REPO / "sample_data", "v1.0-mini", model.cfg, split=None, train=False)
+    idx = 7
+    threaded = fresh()[idx]
+    assert len(where) == 18 and all(n.startswith("beverse-decode") for n in where)
+
+    class Inline:
+        def submit(self, fn, *args):
+            f: Future = Future()
+            f.set_result(fn(*args))
+            return f
+    monkeypatch.setattr(dataset_module, "_decoder_pool", lambda: Inline())
+    where.clear()
+    inline = fresh()[idx]
+    assert len(where) == 18 and set(where) == {threading.current_thread().name}
+    for key in ("imgs", "rots", "trans", "intrins", "post_rots", "post_trans"):
+        assert torch.equal(threaded[key], inline[key]), key
+    assert threaded["meta"]["image_paths"] == inline["meta"]["image_paths"]

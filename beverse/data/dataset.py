@@ -25,8 +25,10 @@ Item (``BEVerseDataset[i]``; ``collate`` adds the batch dimension B in front and
 from __future__ import annotations
 
 import os
+import threading
 import warnings
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -56,6 +58,11 @@ IMAGE_CACHE = 48
 """Decoded network-input images kept per process in evaluation mode (LRU; two samples' 3-frame windows of 6
 cameras are 36): the next keyframe of a scene re-uses its past frames' images instead of decoding all 18 again."""
 """Sample infos kept per process (a bounded LRU: a loader worker's memory does not grow over an epoch)."""
+DECODE_THREADS = 2
+"""Threads decoding an evaluation-mode item's new images at once (PIL releases the GIL while it decodes and
+resizes; the studio's next keyframe decodes its 6 new images on both cores)."""
+_decode_pool: tuple[int, ThreadPoolExecutor] | None = None
+_decode_pool_lock = threading.Lock()
 _MEAN_255 = torch.tensor(IMAGENET_MEAN) * 255.0
 _INV_STD_255 = 1.0 / (torch.tensor(IMAGENET_STD) * 255.0)
 
@@ -76,6 +83,15 @@ def _to_tensor(img: Image.Image) -> torch.Tensor:
     arr = torch.from_numpy(np.array(img, dtype=np.float32))  # [H, W, 3], own copy
     arr.sub_(_MEAN_255).mul_(_INV_STD_255)
     return arr.permute(2, 0, 1).contiguous()
+
+
+def _decoder_pool() -> ThreadPoolExecutor:
+    """This process's decode threads (made on first use; a forked loader worker makes its own)."""
+    global _decode_pool
+    with _decode_pool_lock:
+        if _decode_pool is None or _decode_pool[0] != os.getpid():
+            _decode_pool = (os.getpid(), ThreadPoolExecutor(DECODE_THREADS, thread_name_prefix="beverse-decode"))
+        return _decode_pool[1]
 
 
 class BEVerseDataset(torch.utils.data.Dataset):
@@ -242,6 +258,7 @@ class BEVerseDataset(torch.utils.data.Dataset):
         rng = self._generator() if self.train else None
         augs: dict[str, Any] = {}
         done: dict[Path, torch.Tensor] = {}
+        hits, decoding = self._start_decoding(window[:s], present)
         for si, k in enumerate(window[:s]):
             info = self.info(k) if k >= 0 else present
             paths.append({})
@@ -250,15 +267,20 @@ class BEVerseDataset(torch.utils.data.Dataset):
                 ci_info = info.cams[cam]
                 if ci_info.data_path in done:  # a substituted past frame: same image, same augmentation
                     imgs[si, ci] = done[ci_info.data_path]
-                elif (hit := self._decoded_image(ci_info.data_path)) is not None:
+                elif (hit := hits.get(ci_info.data_path)) is not None:
                     augs.setdefault(cam, hit[1])
                     imgs[si, ci] = done[ci_info.data_path] = hit[0]
                 else:
-                    img = load_image(ci_info.data_path)
+                    pending = decoding.get(ci_info.data_path)
+                    img, aug, tensor = pending.result() if pending is not None else \
+                        (load_image(ci_info.data_path), None, None)
                     if cam not in augs:  # one augmentation per camera, shared by all frames
                         self._check_resize(img.size)
-                        augs[cam] = sample_image_aug(img.size, (fh, fw), self.resize_lim, rng, self.train)
-                    imgs[si, ci] = done[ci_info.data_path] = _to_tensor(apply_image_aug(img, augs[cam]))
+                        augs[cam] = aug if aug is not None else \
+                            sample_image_aug(img.size, (fh, fw), self.resize_lim, rng, self.train)
+                    if tensor is None or aug != augs[cam]:
+                        tensor = _to_tensor(apply_image_aug(img, augs[cam]))
+                    imgs[si, ci] = done[ci_info.data_path] = tensor
                     self._keep_decoded(ci_info.data_path, done[ci_info.data_path], augs[cam])
                 post_rots[si, ci], post_trans[si, ci] = image_aug_matrices(augs[cam])
                 intrins[si, ci] = torch.from_numpy(ci_info.intrinsic).to(torch.float32)
@@ -271,6 +293,38 @@ class BEVerseDataset(torch.utils.data.Dataset):
         rots, trans = augment_extrinsics(rots, trans, torch.from_numpy(bev_matrix).to(torch.float32))
         return ({"imgs": imgs, "rots": rots, "trans": trans, "intrins": intrins, "post_rots": post_rots,
                  "post_trans": post_trans}, paths, depth_paths)
+
+    def _start_decoding(self, window: list[int], present: SampleInfo
+                        ) -> tuple[dict[Path, tuple[torch.Tensor, Any]], dict[Path, Future]]:
+        """Evaluation mode: the cached images of the input frames ``window`` and, for the others, their decode
+        (image, its evaluation augmentation, network-input tensor) started on the decode threads. The caller
+        uses them in its own order, so the item (and which error is raised first) is the sequential one's. Training
+        decodes in the caller (its augmentation draws come in order)."""
+        hits: dict[Path, tuple[torch.Tensor, Any]] = {}
+        todo: list[Path] = []
+        if self.train:
+            return hits, {}
+        for k in window:
+            info = self.info(k) if k >= 0 else present
+            for cam in self.camera_names:
+                path = info.cams[cam].data_path
+                if path in hits or path in todo:
+                    continue
+                hit = self._decoded_image(path)
+                if hit is not None:
+                    hits[path] = hit
+                else:
+                    todo.append(path)
+        if len(todo) < 2:
+            return hits, {}
+        fh, fw = self.image_size
+
+        def decode(path: Path) -> tuple[Image.Image, Any, torch.Tensor]:
+            img = load_image(path)
+            aug = sample_image_aug(img.size, (fh, fw), self.resize_lim, None, False)
+            return img, aug, _to_tensor(apply_image_aug(img, aug))
+        pool = _decoder_pool()
+        return hits, {path: pool.submit(decode, path) for path in todo}
 
     @staticmethod
     def _image_key(path: Path) -> tuple[str, int, int] | None:
