@@ -1,6 +1,7 @@
 """Model results of one keyframe -> the pieces of a :class:`viewers.frame.StudioFrame` (post-processing included).
 
-A frame is a per-sample :class:`viewers.frame.CameraPart` (:func:`camera_part`) plus one
+A frame is a per-sample :class:`viewers.frame.CameraPart` (:func:`camera_part`; its item-only half, the frustum
+geometry, de-normalised images and GT depth maps, is :func:`camera_inputs`, which needs no model output) plus one
 :class:`viewers.frame.TaskLayer` per task (:func:`task_layer`: the detection / map / motion post-processing and
 layer colouring of that task only), put together by :func:`compose_frame`. The frame pipeline
 (:mod:`viewers.pipeline`) caches each piece by what it depends on; :func:`build_frame` builds all at once.
@@ -157,30 +158,55 @@ def gt_boxes_of(item: Mapping[str, Any]) -> Boxes | None:
     return Boxes.from_bottom_boxes(boxes[keep], labels[keep])
 
 
-def camera_part(model: BEVerse, item: Mapping[str, Any], depth: torch.Tensor, bev_frames: torch.Tensor | None,
-                context: SampleContext = SampleContext(), options: FrameOptions = FrameOptions(),
-                random_weights: bool = False) -> CameraPart:
-    """The per-sample part: depth ``[N, D, fH, fW]`` (or ``[1, 1, N, D, fH, fW]``) of the present frame, the
-    frames' BEV ``[1, S, C, H, W]`` (feature-norm layer; None to skip)."""
-    cfg = model.cfg
-    meta = item.get("meta", {}) or {}
-    image_size = tuple(cfg.image_encoder.image_size)
-    bins = _np(model.transformer.depth_values).astype(np.float32)
-    d = _np(depth)
-    d = d.reshape(d.shape[-4:])  # [N, D, fH, fW]
+@dataclass(frozen=True)
+class CameraInputs:
+    """What the camera part takes from the dataset item alone (no model output): the present frame's frustum
+    ``geometry [N, D, fH, fW, 3]`` (ego metres), de-normalised ``images [N, H, W, 3]`` uint8, per-camera network
+    intrinsics ``[3, 3]`` and camera-to-ego ``[4, 4]``, GT depth maps (network-input pixels, metres, or None) and the
+    GT boxes. Built by :func:`camera_inputs` (the frame pipeline starts it while the image encoder runs)."""
+
+    geometry: np.ndarray
+    images: np.ndarray
+    intrinsics: list[np.ndarray]
+    cam_to_ego: list[np.ndarray]
+    gt_depth: list[np.ndarray | None]
+    gt_boxes: Boxes | None
+
+
+def camera_inputs(model: BEVerse, item: Mapping[str, Any]) -> CameraInputs:
+    """The item-only half of :func:`camera_part` (see :class:`CameraInputs`)."""
+    image_size = tuple(model.cfg.image_encoder.image_size)
     device = model.transformer.depth_values.device
     with torch.no_grad():
         cams = present_geometry(item)
         cams = CameraGeometry(*(t.to(device) for t in (cams.rots, cams.trans, cams.intrins, cams.post_rots,
                                                         cams.post_trans)))
         geometry = _np(model.transformer.geometry(cams)[0]).astype(np.float32)  # [N, D, fH, fW, 3]
-    images = denormalize(item["imgs"][-1])
     rots, trans = _np(item["rots"])[-1], _np(item["trans"])[-1]
     intrins, post_rots, post_trans = _np(item["intrins"])[-1], _np(item["post_rots"])[-1], _np(item["post_trans"])[-1]
+    n = len(CAMERA_NAMES)
+    return CameraInputs(geometry=geometry, images=denormalize(item["imgs"][-1]),
+                        intrinsics=[network_intrinsic(intrins[i], post_rots[i], post_trans[i]) for i in range(n)],
+                        cam_to_ego=[cam_to_ego_matrix(rots[i], trans[i]) for i in range(n)],
+                        gt_depth=gt_depth_images(item, image_size), gt_boxes=gt_boxes_of(item))
+
+
+def camera_part(model: BEVerse, item: Mapping[str, Any], depth: torch.Tensor, bev_frames: torch.Tensor | None,
+                context: SampleContext = SampleContext(), options: FrameOptions = FrameOptions(),
+                random_weights: bool = False, inputs: CameraInputs | None = None) -> CameraPart:
+    """The per-sample part: depth ``[N, D, fH, fW]`` (or ``[1, 1, N, D, fH, fW]``) of the present frame, the
+    frames' BEV ``[1, S, C, H, W]`` (feature-norm layer; None to skip); ``inputs``: :func:`camera_inputs` of
+    ``item`` when already built."""
+    cfg = model.cfg
+    meta = item.get("meta", {}) or {}
+    image_size = tuple(cfg.image_encoder.image_size)
+    bins = _np(model.transformer.depth_values).astype(np.float32)
+    d = _np(depth)
+    d = d.reshape(d.shape[-4:])  # [N, D, fH, fW]
+    inp = inputs if inputs is not None else camera_inputs(model, item)
+    geometry, gts = inp.geometry, inp.gt_depth
     exp_d, ent = expected_depth(d, bins), entropy(d)
-    gts = gt_depth_images(item, image_size)
-    cameras = [CameraView(name, images[i], network_intrinsic(intrins[i], post_rots[i], post_trans[i]),
-                          cam_to_ego_matrix(rots[i], trans[i]), exp_d[i], ent[i], gts[i])
+    cameras = [CameraView(name, inp.images[i], inp.intrinsics[i], inp.cam_to_ego[i], exp_d[i], ent[i], gts[i])
                for i, name in enumerate(CAMERA_NAMES)]
     norm = None
     if bev_frames is not None:
@@ -194,7 +220,7 @@ def camera_part(model: BEVerse, item: Mapping[str, Any], depth: torch.Tensor, be
         sample_token=str(meta.get("sample_token", "")), scene_token=str(meta.get("scene_token", "")),
         scene_name=context.scene_name, index_in_scene=context.index_in_scene,
         timestamp=ts / 1e6 if ts > 1e11 else ts, cameras=cameras, depth=d.astype(np.float32), geometry=geometry,
-        bins=bins, image_size=image_size, points=lifted_points(geometry, d, options), gt_boxes=gt_boxes_of(item),
+        bins=bins, image_size=image_size, points=lifted_points(geometry, d, options), gt_boxes=inp.gt_boxes,
         feature_norm=norm, centre_probe=centre_probe, n_future=cfg.n_future, random_weights=random_weights)
 
 

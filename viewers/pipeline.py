@@ -19,9 +19,10 @@ is read from the cached camera part (no model call). The model side is :class:`b
 
 Overlap (``overlap=True``, the default). The post-processing of a new frame is numpy and small-tensor Python work
 that leaves the second core idle while it runs, and the model's convolutions release the GIL. So :meth:`frame`
-hands the pure builders (:func:`viewers.frame_builder.camera_part`, :func:`viewers.frame_builder.task_layer`) to one
-helper thread as soon as their inputs exist: the camera part (frustum geometry, lifted points, GT depth maps,
-de-normalised images) is built while the temporal model and the task decoders run, and each task's
+hands the pure builders (:func:`viewers.frame_builder.camera_inputs`, :func:`viewers.frame_builder.camera_part`,
+:func:`viewers.frame_builder.task_layer`) to one helper thread as soon as their inputs exist: the item-only half of
+the camera part (frustum geometry, GT depth maps read from their PNGs, de-normalised images) while the image encoder
+runs, the rest of it (depth summaries, lifted points, feature norm) while the temporal model runs, and each task's
 post-processing (detection NMS, map colouring, motion instances) while the next task's decoder runs. The builders
 are the same functions on the same inputs, so the pieces are identical to a sequential run (tested); the cache is
 touched by the calling thread only. Timings of the helper's work are still reported under ``postprocess`` (they
@@ -47,7 +48,8 @@ from beverse.model.beverse import BEVerse
 from beverse.streaming import StageClock, StreamingForward, TemporalInputs, frame_keys_of, item_frames
 from viewers.backend import FrameRequest, SceneSummary
 from viewers.frame import CameraPart, DepthProbe, StudioFrame, TaskLayer
-from viewers.frame_builder import FrameOptions, SampleContext, camera_part, compose_frame, part_probe, task_layer
+from viewers.frame_builder import (CameraInputs, FrameOptions, SampleContext, camera_inputs, camera_part,
+                                   compose_frame, part_probe, task_layer)
 
 
 T = TypeVar("T")
@@ -176,28 +178,40 @@ class FramePipeline:
         """The per-sample part of ``token`` (its frames' BEVs are computed on the way and stay cached)."""
         return self._finish_part(token, self._start_part(token, timings), timings)
 
-    def _start_part(self, token: str, timings: dict[str, float] | None) -> CameraPart | tuple[Future, Callable]:
-        """The cached camera part, or its model inputs computed here and its build handed to the helper."""
+    def _start_part(self, token: str, timings: dict[str, float] | None
+                    ) -> CameraPart | tuple[Future, list[Callable]]:
+        """The cached camera part, or: its item-only half (:func:`viewers.frame_builder.camera_inputs`) handed to
+        the helper, the present frame's depth and the frames' BEVs computed here, then the rest of its build
+        handed to the helper."""
         hit = self.cache.get((Kind.CAMERA_PART, token))
         if hit is not None:
             return hit
         item, frames = self._inputs(token, timings)
+        inputs_job = self._timed(camera_inputs, timings, "postprocess")  # item only: overlaps the image encoder
+        inputs = self._submit(inputs_job, self.model, item)
         self.boundary("image encoder")
         depth, _ = self.stream.lift(frames[-1], timings)
         bev_frames = torch.stack([self.stream.bev_frame(f, timings) for f in frames])[None]
         self.boundary("camera part")
         scene, index = self.source.locate(token)
-        job = self._timed(camera_part, timings, "postprocess")
-        return self._submit(job, self.model, item, depth, bev_frames, SampleContext(scene.name, index),
-                            self.options, self.random_weights), job
+        job = self._timed(self._build_part, timings, "postprocess")
+        return self._submit(job, item, depth, bev_frames, SampleContext(scene.name, index), inputs), \
+            [inputs_job, job]
 
-    def _finish_part(self, token: str, started: CameraPart | tuple[Future, Callable],
+    def _build_part(self, item: dict[str, Any], depth: torch.Tensor, bev_frames: torch.Tensor,
+                    context: SampleContext, inputs: "Future[CameraInputs]") -> CameraPart:
+        # on the helper (FIFO, one thread): ``inputs`` was submitted before this job, so it is done
+        return camera_part(self.model, item, depth, bev_frames, context, self.options, self.random_weights,
+                           inputs.result())
+
+    def _finish_part(self, token: str, started: CameraPart | tuple[Future, list[Callable]],
                      timings: dict[str, float] | None) -> CameraPart:
         if isinstance(started, CameraPart):
             return started
-        future, job = started
+        future, jobs = started
         part = future.result()
-        self._merge(timings, job)
+        for job in jobs:
+            self._merge(timings, job)
         self.counters.camera_parts_built += 1
         self.cache.put((Kind.CAMERA_PART, token), part)
         return part
