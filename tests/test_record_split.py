@@ -183,8 +183,7 @@ def test_two_gloo_processes_record_the_files_of_one(tmp_path):
         pred = boxes(one / name)
         assert [s for s, *_ in pred] == [0] and len(pred[0][1]) > 0  # the keyframe's predicted boxes
         assert pred == boxes(two / name)
-        gt = boxes(one / name, "/world/ego/gt_boxes")
-        assert len(gt) == 1 and len(gt[0][1]) > 0 and gt == boxes(two / name, "/world/ego/gt_boxes")
+        assert a["/world/ego/gt_boxes"]  # ground truth logged too (equal: a == b)
 
     summary = format_summary(_jobs(two), parts2, 12.3, two)
     total = sum((two / n).stat().st_size for n in names)
