@@ -133,7 +133,8 @@ def load_checkpoint(model: nn.Module, path: str | os.PathLike, strict: bool = Tr
     if rep.nonfinite and not allow_nonfinite:
         raise CheckpointError("checkpoint has non-finite weights\n" + rep.summary())
     bad = {k for k, *_ in rep.mismatched} | {k for k, *_ in rep.wrong_dtype}
-    usable = {k: v for k, v in sd.items() if k in model.state_dict() and k not in bad}
+    own = model.state_dict().keys()  # once: state_dict() walks every module (~750 calls made loading take ~20 s)
+    usable = {k: v for k, v in sd.items() if k in own and k not in bad}
     model.load_state_dict(usable, strict=False)
     rep.loaded = len(usable)
     return rep

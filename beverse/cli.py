@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("beverse.evaluate", "evaluate a checkpoint (det / map / motion metrics)"),
     "export": ("beverse.export", "write a training checkpoint's weights as a small (fp16) file"),
     "serve": ("app.cli", "run BEVerse Studio (FastAPI + viser + rerun)"),
-    "record": ("viewers.record_cli", "write a rerun .rrd recording of a scene"),
+    "record": ("viewers.record_cli", "write a rerun .rrd recording of a scene, or one per scene of a split"),
     "export-video": ("viewers.video", "write an MP4 of a scene for stakeholders (cameras, top-down, BEV, legend)"),
     "bench": ("bench.cli", "run a benchmark"),
 }
