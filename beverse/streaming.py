@@ -7,8 +7,11 @@ The temporal model then fuses the stacked frames into the present BEV; each task
 from the cached present BEV (and the cached shared task feature), so a grid change re-runs only that task.
 
 This is the one streaming implementation: the studio (``app.session``), ``beverse record``, ``beverse eval`` and the
-benchmarks use :class:`StreamingForward`. Its results equal ``BEVerse.forward`` on the same batch (bit for bit on
-the CPU; ``tests/test_pipeline_streaming.py``).
+benchmarks use :class:`StreamingForward` (``beverse eval`` through :meth:`StreamingForward.forward_batch`). Its
+results equal ``BEVerse.forward`` on the same batch, bit for bit on the CPU for the reference modules
+(``tests/test_pipeline_streaming.py``); the fused inference model convolves one frame's 6 images at a time instead
+of all S x 6, which can change the last float32 bits of its outputs, not the evaluation metrics
+(``tests/test_pipeline_eval.py``).
 
 Cache validity: a frame key must identify the frame's images *and* calibration (a sample token of an eval-mode
 dataset does; a training item with random image-view or BEV augmentation does not: do not stream those).
