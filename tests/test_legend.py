@@ -346,3 +346,79 @@ def test_placed_labels_do_not_overlap():
 def test_legend_panel_html_in_order():
     html = L.legend_panel_html(["map_diff", BevLayer.DET_HEATMAP])
     assert html.index('data-key="map_diff"') < html.index('data-key="det_heatmap"')
+
+
+def test_gt_boxes_in_camera_panels_are_dashed_in_the_gt_class_colour():
+    cam = _camera()
+    box = Boxes(np.array([[10.0, 0.0, 0.0]], np.float32), np.array([[4.0, 2.0, 1.6]], np.float32),
+                np.zeros(1, np.float32), np.zeros((1, 2), np.float32), np.array([0]), np.ones(1, np.float32))
+    solid = draw_boxes(cam.image, cam, box, None)
+    dashed = draw_boxes(cam.image, cam, box, None, gt=True)
+    close = lambda a, b: np.abs(np.subtract(a, b)).max() <= 6  # anti-aliased lines: within a few levels
+    assert close(_dominant(solid), class_color(0))
+    assert close(_dominant(dashed), L.gt_class_color(0)) and not close(_dominant(dashed), class_color(0))
+    lit_solid, lit_dashed = (solid.sum(-1) > 0).sum(), (dashed.sum(-1) > 0).sum()
+    assert 0.3 * lit_solid < lit_dashed < 0.85 * lit_solid, "dashes leave gaps (6 px on, 4 px off)"
+    # camera_panel draws GT that way too
+    panel = camera_panel(cam, Boxes.empty(), box)
+    np.testing.assert_array_equal(panel[:, :cam.image.shape[1]], dashed)
+
+
+def test_viser_gt_wireframes_are_dashes_of_the_box_edges():
+    from viewers.viser_scene import gt_box_dashes
+
+    box = Boxes(np.array([[0.0, 0.0, 1.0]], np.float32), np.array([[4.0, 2.0, 2.0]], np.float32),
+                np.zeros(1, np.float32), np.zeros((1, 2), np.float32), np.array([3]), np.ones(1, np.float32))
+    dashes, owner = gt_box_dashes(box)
+    dash, gap = L.GT_DASH_M
+    lengths = np.linalg.norm(dashes[:, 1] - dashes[:, 0], axis=1)
+    assert (owner == 0).all() and lengths.max() <= dash + 1e-5
+    # 4 edges of 4 m, 8 of 2 m: a 4 m edge holds 4 whole dashes (period 1 m), a 2 m edge 2
+    assert len(dashes) == 4 * 4 + 8 * 2
+    assert abs(lengths.sum() - (4 * 4 + 8 * 2) * dash) < 1e-4
+
+
+def test_frustum_click_finds_the_clicked_pixel():
+    from viewers.viser_scene import CAMERA_FRUSTUM_SCALE, frustum_pixel
+
+    cam = _camera()
+    back = _camera()
+    back.name = "CAM_BACK"
+    back.cam_to_ego = back.cam_to_ego.copy()
+    back.cam_to_ego[:3, :3] = np.diag([-1.0, -1.0, 1.0]).astype(np.float32) @ back.cam_to_ego[:3, :3]
+    h, w = cam.image.shape[:2]
+    t = np.tan(np.arctan2(h / 2.0, cam.intrinsic[1, 1]))
+    z = CAMERA_FRUSTUM_SCALE / np.cbrt(t * t * (w / h) / 3.0)
+    for u, v in ((50.0, 30.0), (300.0, 100.0)):
+        on_plane = np.array([((u + 0.5) / w * 2 - 1) * t * (w / h) * z, ((v + 0.5) / h * 2 - 1) * t * z, z])
+        target = cam.cam_to_ego[:3, :3] @ on_plane + cam.cam_to_ego[:3, 3]
+        origin = np.array([-3.0, 0.4, 2.0])
+        name, pu, pv, dist = frustum_pixel(origin, target - origin, [back, cam])
+        assert name == "CAM_FRONT" and abs(pu - u) < 1e-3 and abs(pv - v) < 1e-3
+        assert abs(dist - 1.0) < 1e-6  # the direction ends on the plane
+    assert frustum_pixel(np.array([-3.0, 0.0, 2.0]), np.array([0.0, 0.0, 1.0]), [back, cam]) is None
+    # the back camera's image, seen from in front of the ego looking backwards
+    name, _, _, _ = frustum_pixel(np.array([5.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0]), [cam, back])
+    assert name == "CAM_FRONT"  # the first image plane on the ray (the front one, from its back side)
+    name, _, _, _ = frustum_pixel(np.array([-0.5, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0]), [cam, back])
+    assert name == "CAM_BACK"
+
+
+def test_slider_value_texts():
+    from viewers.viser_app import grid_markdown, horizon_marks, timestep_markdown
+
+    g = BEVGrid((-30.0, 30.0, 0.3), (-15.0, 15.0, 0.3), (-10.0, 10.0, 20.0))
+    assert grid_markdown(g) == ("x **-30.0 … 30.0 m** · y **-15.0 … 15.0 m** · cell **0.30 m** → 200 × 100 cells")
+    assert horizon_marks(4) == ((0, "now"), (1, "+0.5 s"), (2, "+1.0 s"), (3, "+1.5 s"), (4, "+2.0 s"))
+    assert "+1.5 s" in timestep_markdown(3) and "now" in timestep_markdown(0)
+
+
+def test_legend_keys_follow_the_view():
+    from viewers.viser_scene import MapMode, Overlay, ViewState, legend_keys
+
+    view = ViewState(overlays={Overlay.MAP, Overlay.MOTION_FLOW}, map_mode=MapMode.DIFF, show_points=False)
+    assert legend_keys(None, view) == ["pred_boxes", "gt_boxes", "map_diff", "motion_flow", "probe_ray"]
+    view = ViewState(overlays=set(), show_pred=False, show_gt=False)
+    assert legend_keys(None, view) == ["lifted_points", "probe_ray"]
+    for k in legend_keys(None, ViewState(overlays=set(Overlay))):
+        L.legend_for(k)  # every key has a legend

@@ -189,7 +189,6 @@ def test_sliders_show_their_values(page, tab_view):
     from viewers.viser_app import grid_markdown
 
     view = tab_view
-    _open_folder(page, "Model")
     _open_folder(page, "grid sampler: map")
 
     def shown(g):
@@ -214,7 +213,6 @@ def test_sliders_show_their_values(page, tab_view):
         view._reset_grids()
         assert view.wait_refresh(n, 600)
     _open_folder(page, "grid sampler: map")
-    _open_folder(page, "Model")
 
 
 def test_depth_debugging_panels_are_full_size_and_a_camera_click_probes(page, tab_view):

@@ -53,8 +53,8 @@ def depth_strip(cam: CameraView) -> np.ndarray:
 def camera_panel(cam: CameraView, pred: Boxes, gt: Boxes | None, probe_uv: tuple[float, float] | None = None,
                  strip: np.ndarray | None = None, base: np.ndarray | None = None) -> np.ndarray:
     """``[H, 3 W + 2 sep, 3]`` uint8: image (GT dashed in GT class colours, predictions solid by class, probe pixel
-    as a ring), expected depth, entropy. ``strip``: :func:`depth_strip` of ``cam`` and ``base``: the image with ``gt`` drawn, when the caller
-    keeps them (they depend on the sample only)."""
+    as a ring), expected depth, entropy. ``strip``: :func:`depth_strip` of ``cam`` and ``base``: the image with
+    ``gt`` drawn, when the caller keeps them (they depend on the sample only)."""
     img = base if base is not None else (draw_boxes(cam.image, cam, gt, None, gt=True) if gt is not None
                                          else cam.image)
     img = draw_boxes(img, cam, pred, None)

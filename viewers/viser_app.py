@@ -227,8 +227,9 @@ class ClientView:
 
     # -- GUI --------------------------------------------------------------------------------------------------
     def _build_gui(self) -> None:
-        """The main panel (view presets, Sample, Display, Legend open; Model, Depth probe, Cameras, Stats folded) and
-        a standalone left panel with the "Depth debugging" and "Worst frames" tabs (folded until opened)."""
+        """The main panel (view presets; Sample, Legend, Display, Model open; its grid samplers, Depth probe,
+        Cameras, Stats folded) and a standalone left panel with the "Depth debugging" and "Worst frames" tabs
+        (folded until opened)."""
         gui, c = self.client.gui, self.c
         c.status = gui.add_markdown(f"**BEVerse Studio** · {self.backend.status_line()}")
         gui.add_html(KEYBOARD_GUARD_HTML)
@@ -240,6 +241,8 @@ class ClientView:
             n = len(self.scenes[0].sample_tokens) if self.scenes else 1
             c.sample = gui.add_slider("sample", min=0, max=max(n - 1, 1), step=1, initial_value=0)
             c.play = gui.add_checkbox("play", False)
+        with gui.add_folder("Legend"):
+            c.legend = gui.add_html(legend_panel_html(legend_keys(None, self.view)))
         with gui.add_folder("Display"):
             n_future = 4
             c.timestep = gui.add_slider("future timestep", min=0, max=max(n_future, 1), step=1, initial_value=0,
@@ -257,9 +260,7 @@ class ClientView:
             c.max_labels = gui.add_slider("max labels", min=1, max=MAX_LABEL_SLIDER, step=1,
                                           initial_value=self.view.max_labels,
                                           hint="top-N predictions by score within 40 m, 4 m apart")
-        with gui.add_folder("Legend"):
-            c.legend = gui.add_html(legend_panel_html(legend_keys(None, self.view)))
-        with gui.add_folder("Model", expand_by_default=False):
+        with gui.add_folder("Model"):  # open: its grid-sampler folders are folded
             c.temporal = gui.add_checkbox("temporal fusion", True)
             c.align = gui.add_checkbox("ego-motion alignment", True)
             ex = self._extent
@@ -682,7 +683,8 @@ class ClientView:
         if part is None:
             return
         all_key = (part, tuple(sorted(self._cam_uv.items())))
-        if self._depth_all_key is not None and self._depth_all_key[0] is part and self._depth_all_key[1:] == all_key[1:]:
+        old = self._depth_all_key
+        if old is not None and old[0] is part and old[1:] == all_key[1:]:
             return
         h, w = frame.cameras[0].image.shape[:2]
         series, notes = [], []
