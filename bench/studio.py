@@ -14,11 +14,18 @@ the value going in to the last viser message for it flushed and the tab's rerun 
 Reported (median ms over the sequence): ``grid_change_ms``, ``sample_step_ms``, ``display_toggle_ms``,
 ``probe_ms`` and ``grid_change_vs_sample_step`` (ratio of the two medians of this run). Targets (2 idle CPU cores,
 CLI defaults): grid change <= 150 ms, display toggle <= 50 ms, sample step <= 400 ms, ratio <= 0.35.
+
+CPU time, which other processes on the machine disturb far less than wall time: every action records the process's
+CPU ms (``cpu_ms``), and ``cpu_ms_by_thread`` holds, per kind of action, the median CPU ms of each thread of the
+process (Python threads by name: ``beverse-model_0`` the model worker, ``beverse-frame_0`` the frame pipeline's
+helper, ``beverse-decode_*`` image decoding, ``rerun-publisher``, ``viser-client-*`` a tab's refresh thread; native
+threads by their kernel name, e.g. torch's intra-op pool), read from ``/proc/self/task`` (Linux; empty elsewhere).
 """
 from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import statistics
 import tempfile
 import threading
@@ -98,6 +105,37 @@ def _wait_view(vis: Any, timeout: float = 120.0) -> Any:
     return next(iter(vis.clients.values()))
 
 
+_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def thread_cpu() -> dict[str, float]:
+    """CPU seconds so far of each thread of this process, summed by name (Python threads by their name, the others
+    by their kernel name prefixed ``native:``), from ``/proc/self/task``; ``{}`` where there is none."""
+    names = {t.native_id: t.name for t in threading.enumerate() if t.native_id is not None}
+    out: dict[str, float] = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                stat = f.read()
+        except OSError:  # the thread ended meanwhile
+            continue
+        comm = stat[stat.index("(") + 1: stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2:].split()
+        name = names.get(int(tid)) or f"native:{comm}"
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / _TICK  # utime + stime
+    return out
+
+
+def cpu_delta(after: dict[str, float], before: dict[str, float]) -> dict[str, float]:
+    """Per-thread CPU ms between two :func:`thread_cpu` snapshots (threads that did not run left out)."""
+    out = {k: (v - before.get(k, 0.0)) * 1e3 for k, v in after.items()}
+    return {k: v for k, v in out.items() if v > 0}
+
+
 def _act(view: Any, publisher: Any, apply: Callable[[], None], timeout: float = 300.0) -> float:
     """Seconds from ``apply()`` (a GUI value going in) to the last viser message flushed and the tab's rerun
     recording logged and flushed."""
@@ -167,12 +205,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         quick = bool(args.quick)
         steps = 2 if quick else min(8, n_samples - 3)
         times: dict[str, list[float]] = {"sample_step": [], "grid_change": [], "display_toggle": [], "probe": []}
+        cpu: dict[str, list[dict[str, float]]] = {k: [] for k in times}
         actions: list[dict[str, Any]] = []
 
         def record(kind: str, label: str, apply: Callable[[], None]) -> None:
+            before, p0 = thread_cpu(), time.process_time()
             dt = _act(view, publisher, apply)
+            p1, used = time.process_time(), cpu_delta(thread_cpu(), before)
             times[kind].append(dt)
-            actions.append({"kind": kind, "action": label, "ms": dt * 1e3, "sent": list(view.last_sent)})
+            cpu[kind].append(used)
+            actions.append({"kind": kind, "action": label, "ms": dt * 1e3, "cpu_ms": (p1 - p0) * 1e3,
+                            "sent": list(view.last_sent)})
 
         trained = view._trained
         map_x, det_y = trained["map"].xbound, trained["3dod"].ybound
@@ -211,6 +254,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             if quick:
                 break
         med = {k: statistics.median(v) * 1e3 for k, v in times.items() if v}
+        by_thread = {kind: {name: statistics.median(r.get(name, 0.0) for r in rows)
+                            for name in sorted({n for r in rows for n in r})}
+                     for kind, rows in cpu.items() if rows}
+        cpu_med = {kind: statistics.median(a["cpu_ms"] for a in actions if a["kind"] == kind) for kind in by_thread}
         res: dict[str, Any] = {
             "bench": "studio", "config": args.config, "checkpoint": None if checkpoint is None else str(checkpoint),
             "device": str(loaded.device), "precision": loaded.precision.value if hasattr(loaded.precision, "value")
@@ -220,6 +267,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "grid_change_vs_sample_step": (med["grid_change"] / med["sample_step"]
                                            if med.get("grid_change") and med.get("sample_step") else None),
             "targets": TARGETS, "first_frame_s": first_frame_s, "load_s": load_s,
+            "cpu_ms": cpu_med, "cpu_ms_by_thread": {k: {n: round(v, 1) for n, v in sorted(
+                d.items(), key=lambda x: -x[1]) if v > 0} for k, d in by_thread.items()},
             "actions": actions, "viser_bytes": tab.bytes, "viser_ws_frames": tab.frames,
             "rerun": {"mode": "live" if live else "memory", **vars(publisher.stats), "errors": publisher.errors},
             "work": session.counters.snapshot(), "peak_rss_mib": peak_rss_mib(), "machine": machine(),
@@ -250,7 +299,10 @@ def render(r: dict[str, Any]) -> str:
     rows.append(["probe_ms", f"{r['probe_ms']:.1f}" if r.get("probe_ms") is not None else "-", "", ""])
     head = (f"bench studio: {r['config']} on {r['device']} ({r['precision']}), {r['threads']} threads, rerun "
             f"{r['rerun']['mode']}; first frame {r['first_frame_s']:.2f} s")
-    return head + "\n" + table(["measure", "value", "target", ""], rows)
+    step = r.get("cpu_ms_by_thread", {}).get("sample_step", {})
+    cpu = ("\nsample step CPU ms (median): process " + f"{r['cpu_ms']['sample_step']:.0f}; "
+           + ", ".join(f"{n} {v:.0f}" for n, v in step.items())) if step else ""
+    return head + "\n" + table(["measure", "value", "target", ""], rows) + cpu
 
 
 def main(args: argparse.Namespace) -> int:

@@ -117,7 +117,8 @@ def test_bench_studio_quick():
     assert res["grid_change_vs_sample_step"] == pytest.approx(res["grid_change_ms"] / res["sample_step_ms"])
     by_action = {a["action"]: a for a in res["actions"]}
     assert by_action["map x range"]["sent"] == ["/bev/map_pred"]  # the map layer's node, nothing else
-    assert by_action["map shows gt"]["sent"] == ["/bev/map_gt"]  # first shown: created once
+    gt_sent = by_action["map shows gt"]["sent"]  # first shown: created once (and its legend, where there is one)
+    assert gt_sent[0] == "/bev/map_gt" and set(gt_sent) <= {"/bev/map_gt", "legend"}, gt_sent
     assert "cameras" in by_action["sample 1"]["sent"] and "points" in by_action["sample 1"]["sent"]
     assert all(not a["sent"] or a["kind"] != "display_toggle" or a["sent"][0].startswith("/bev/")
                for a in res["actions"])
@@ -126,3 +127,28 @@ def test_bench_studio_quick():
     # 2 samples x every task, + one map x-range move and one detection y-range move (quick: no motion move)
     assert work["decoder_runs"] == {"map": 3, "3dod": 3, "motion": 2}
     assert res["rerun"]["errors"] == [] and res["rerun"]["recordings_opened"] == 1 and res["rerun"]["parts"] == 2
+    # CPU shares: a sample step's model work ran on the model worker, its post-processing on the frame helper
+    step = res["cpu_ms_by_thread"]["sample_step"]
+    assert step.get("beverse-model_0", 0) > 0 and step.get("beverse-frame_0", 0) > 0, step
+    assert all(a["cpu_ms"] >= 0 for a in res["actions"]) and res["cpu_ms"]["sample_step"] > 0
+
+
+def test_thread_cpu_names_the_thread_that_burned_it():
+    import threading
+    import time
+
+    from bench.studio import cpu_delta, thread_cpu
+
+    def spin() -> None:
+        t0 = time.thread_time()
+        while time.thread_time() - t0 < 0.3:
+            pass
+    before = thread_cpu()
+    t = threading.Thread(target=spin, name="cpu-burner")
+    t.start()
+    while t.is_alive():
+        after = thread_cpu()  # read while it still exists (an ended thread leaves /proc/self/task)
+        time.sleep(0.02)
+    t.join()
+    used = cpu_delta(after, before)
+    assert used.get("cpu-burner", 0.0) >= 150.0, used  # >= half of its 300 ms (10 ms ticks, last read early)

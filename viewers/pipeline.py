@@ -54,6 +54,8 @@ from viewers.frame_builder import (CameraInputs, FrameOptions, SampleContext, ca
 
 T = TypeVar("T")
 HELPER_THREAD = "beverse-frame"
+POSTPROCESS_FIRST: frozenset[str] = frozenset({"3dod"})
+"""Tasks decoded first in a new frame, so that their long post-processing overlaps the other tasks' decoders."""
 
 
 class Kind(enum.Enum):
@@ -254,12 +256,14 @@ class FramePipeline:
 
     def layers(self, token: str, request: FrameRequest, timings: dict[str, float] | None = None
                ) -> dict[str, TaskLayer]:
-        """Every task's layer; each task's post-processing overlaps the next task's decoder."""
+        """Every task's layer (in :attr:`tasks` order); each task's post-processing overlaps the next task's decoder,
+        the detection task's first (its NMS is the longest post-processing, the other decoders run meanwhile)."""
         grids = self.grids(request)
-        started = [(task, self._start_layer(token, task, grids[task], request.align, request.temporal, timings))
-                   for task in self.tasks]
-        return {task: self._finish_layer(token, task, grids[task], request.align, request.temporal, s, timings)
-                for task, s in started}
+        order = sorted(self.tasks, key=lambda t: t not in POSTPROCESS_FIRST)
+        started = {task: self._start_layer(token, task, grids[task], request.align, request.temporal, timings)
+                   for task in order}
+        return {task: self._finish_layer(token, task, grids[task], request.align, request.temporal, started[task],
+                                         timings) for task in self.tasks}
 
     def frame(self, token: str, request: FrameRequest = FrameRequest(), timings: dict[str, float] | None = None,
               counters: Mapping[str, object] | None = None) -> StudioFrame:
