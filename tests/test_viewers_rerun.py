@@ -46,31 +46,38 @@ def _values(batches, column: str) -> list:
 
 
 def check_content(path: Path, n_frames: int, gt_per_frame: int | None = 2) -> None:
+    """The entities of ``n_frames`` keyframes (``gt_per_frame`` GT boxes each) in the ``.rrd`` at ``path``."""
     cols = _columns(path)
     for cam in CAMERA_NAMES:
         ent = f"/world/ego/cameras/{cam}"
         assert len(_values(cols[ent], "EncodedImage:blob")) == n_frames, cam
         assert _values(cols[ent], "Pinhole:image_from_camera")
-        assert f"{ent}/pred_boxes" in cols and f"{ent}/gt_boxes" in cols
+        for panel in ("expected", "entropy", "probe"):
+            assert f"/depth/{cam}/{panel}" in cols, (cam, panel)
     pred = _values(cols["/world/ego/pred_boxes"], "Boxes3D:centers")
     assert len(pred) == n_frames and all(len(v) > 0 for v in pred)
-    gt = _values(cols["/world/ego/gt_boxes"], "Boxes3D:centers")
+    assert len(_values(cols["/world/ego/pred_boxes"], "Boxes3D:class_ids")) == n_frames
+    gt = _values(cols["/world/ego/gt_boxes"], "LineStrips3D:strips")  # dashed: >= 1 dash per edge
     assert len(gt) == n_frames and all(len(v) > 0 for v in gt)
     if gt_per_frame is not None:
-        assert [len(v) for v in gt] == [gt_per_frame] * n_frames
+        assert all(len(v) >= 12 * gt_per_frame for v in gt)
     pts = _values(cols["/world/ego/lifted_points"], "Points3D:positions")
     assert len(pts) == n_frames and all(len(v) >= 6 * 8 * 22 for v in pts)  # >= the most likely bin per pixel
     for layer in ("det/det_heatmap", "map/map_pred", "map/map_gt", "map/map_diff", "motion/motion_instances",
                   "motion/motion_segmentation", "motion/motion_centerness", "motion/motion_flow",
                   "features/bev_feature_norm"):
         assert _values(cols[f"/bev/{layer}"], "Image:buffer"), layer
+    for layer in ("map/map_pred", "map/map_gt", "map/map_diff", "motion/motion_instances"):
+        assert _values(cols[f"/bev/{layer}"], "SegmentationImage:buffer"), layer
     # motion layers: one image per horizon step (present + 4 future) per frame
     assert len(_values(cols["/bev/motion/motion_instances"], "Image:buffer")) == 5 * n_frames
     trajs = _values(cols["/world/ego/trajectories"], "LineStrips3D:strips")
     assert len(trajs) == n_frames and all(len(v) > 0 for v in trajs)
-    assert _values(cols["/depth/probe"], "BarChart:values")
+    assert _values(cols["/depth/CAM_FRONT/probe"], "BarChart:values")
     assert _values(cols["/metrics/map_iou/mean"], "Scalars:scalars")
     assert "/world/ego/car" in cols
+    for ent in ("/world/ego/pred_boxes", "/world/ego/gt_boxes", "/bev/map/map_pred", "/bev/map/map_diff"):
+        assert _values(cols[ent], "AnnotationContext:context"), ent
 
 
 def test_recording_content_blueprint_and_timelines(frames, tmp_path):

@@ -16,7 +16,7 @@ from typing import Callable, Iterable
 import rerun as rr
 
 from viewers.frame import StudioFrame
-from viewers.rerun_log import blueprint, log_frame, log_static
+from viewers.rerun_log import SceneMetrics, blueprint, log_frame, log_static
 
 APPLICATION_ID = "beverse_studio"
 FLUSH_TIMEOUT_S = 120.0
@@ -32,7 +32,10 @@ def _write_all(fd: int, data: bytes | memoryview) -> None:
 
 def write_recording(frames: Iterable[StudioFrame], path: str | os.PathLike, score_threshold: float = 0.3,
                     on_frame: Callable[[StudioFrame], None] | None = None) -> int:
-    """Log every frame into a new recording at ``path`` (with the studio blueprint). Returns the frame count.
+    """Log every frame into a new recording at ``path`` (with the studio blueprint, active when the file opens).
+    Returns the frame count. The frames are one scene's keyframes: the recording ends with the scene's per-camera
+    depth table and its worst-frames list over all of them (:class:`viewers.rerun_log.SceneMetrics`; only the
+    per-frame metric rows are kept, not the frames).
 
     The file appears only when complete: it is written as ``<name>.<random>.tmp`` beside ``path`` and renamed.
     Any error (a frame that fails, a full disk: ``OSError``) removes the temp file and propagates.
@@ -45,8 +48,9 @@ def write_recording(frames: Iterable[StudioFrame], path: str | os.PathLike, scor
     try:
         rec.send_blueprint(blueprint(), make_active=True, make_default=True)  # opens with the studio layout
         log_static(rec)
+        metrics = SceneMetrics()
         for frame in frames:
-            log_frame(rec, frame, score_threshold)
+            log_frame(rec, frame, score_threshold, metrics)
             count += 1
             if on_frame is not None:
                 on_frame(frame)

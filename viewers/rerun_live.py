@@ -22,7 +22,7 @@ import rerun as rr
 
 from viewers.frame import StudioFrame
 from viewers.record import APPLICATION_ID
-from viewers.rerun_log import blueprint, log_frame, log_static
+from viewers.rerun_log import SceneMetrics, blueprint, log_frame, log_static
 
 STARTUP_TIMEOUT_S = 20.0
 DEFAULT_MEMORY_LIMIT = "25%"
@@ -152,6 +152,7 @@ class RerunLive:
         self._rec: rr.RecordingStream | None = None
         self._lock = threading.Lock()
         self.frames_logged = 0
+        self._metrics: dict[str, SceneMetrics] = {}
 
     @property
     def grpc_url(self) -> str:
@@ -203,7 +204,8 @@ class RerunLive:
                 return
             if self._rec is None:
                 self._connect()
-            log_frame(self._rec, frame, self.score_threshold)
+            log_frame(self._rec, frame, self.score_threshold,
+                      self._metrics.setdefault(frame.scene_name, SceneMetrics()))
             self._rec.flush()
             self.frames_logged += 1
 

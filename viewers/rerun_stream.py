@@ -9,7 +9,9 @@ recording id ``<client>/<scene>``, the name ``<client> · <scene>`` and the stud
 For every sample index a recording remembers which camera part, task layers and (layer, score threshold) of boxes
 it holds; publishing a frame logs the camera part only for a new sample, a task layer only when that layer changed
 (a grid change of that task), and the predicted boxes when the detection layer or the client's score threshold
-changed. Publishing is coalesced per client: while the thread is busy, only the newest frame of a client waits.
+changed; when any of those was logged, the frame's metrics (per-camera depth error, detection matches) and the
+scene's worst-frames list over the keyframes this recording holds (:class:`viewers.rerun_log.SceneMetrics`).
+Publishing is coalesced per client: while the thread is busy, only the newest frame of a client waits.
 """
 from __future__ import annotations
 
@@ -24,8 +26,8 @@ import rerun as rr
 
 from viewers.frame import StudioFrame
 from viewers.record import APPLICATION_ID
-from viewers.rerun_log import (blueprint, log_camera_part, log_pred_boxes, log_static, log_task_layer, log_timings,
-                               set_sample_time)
+from viewers.rerun_log import (SceneMetrics, blueprint, log_camera_part, log_pred_boxes, log_scene_metrics,
+                               log_static, log_task_layer, log_timings, set_sample_time)
 
 log = logging.getLogger("beverse.rerun")
 MAX_RECORDINGS = 32
@@ -87,6 +89,7 @@ class _Recording:
     def __init__(self, rec: rr.RecordingStream, client: str, scene: str) -> None:
         self.rec = rec
         self.samples: dict[int, _Logged] = {}
+        self.metrics = SceneMetrics()
         rec.send_recording_name(f"{client} · {scene}")
         log_static(rec)
 
@@ -204,23 +207,30 @@ class RerunPublisher:
         rec = r.rec
         part = frame.part
         set_sample_time(rec, frame.index_in_scene)
+        changed = False
         if part is not None and logged.part is not part:
             log_camera_part(rec, part)
             logged.part, logged.boxes = part, None
             self.stats.parts += 1
+            changed = True
         for task, layer in frame.layers.items():
             if logged.layers.get(task) is not layer:
                 set_sample_time(rec, frame.index_in_scene)
                 log_task_layer(rec, layer, frame.n_future)
                 logged.layers[task] = layer
                 self.stats.layers += 1
+                changed = True
         det = frame.layers.get("3dod")
         boxes_key = (det, threshold)
         if logged.boxes is None or logged.boxes[0] is not det or logged.boxes[1] != threshold:
             set_sample_time(rec, frame.index_in_scene)
-            log_pred_boxes(rec, frame, frame.pred_boxes.above(threshold))
+            log_pred_boxes(rec, frame.pred_boxes.above(threshold))
             logged.boxes = boxes_key
             self.stats.boxes += 1
+            changed = True
+        if changed:
+            set_sample_time(rec, frame.index_in_scene)
+            log_scene_metrics(rec, frame, r.metrics, r.metrics.update(frame, threshold))
         if frame.timings and logged.timings is not frame.timings:
             log_timings(rec, frame.timings)
             logged.timings = frame.timings
