@@ -1,5 +1,5 @@
 """A real headless Chromium opens the studio's viser page: the GUI is there, the 3D canvas is not blank, and a
-screenshot is kept at docs/studio_viser.png. Skipped when /usr/bin/chromium or playwright is missing."""
+screenshot is kept at docs/studio_viser.png (written only with BEVERSE_UPDATE_DOCS=1). Skipped when /usr/bin/chromium or playwright is missing."""
 from __future__ import annotations
 
 import re
@@ -115,19 +115,28 @@ def test_viser_page_shows_gui_and_scene(page, servers, tab_view, tmp_path):
     # several distinct colours are drawn (map, motion instances, boxes, points), not one background
     quantised = {tuple(c) for c in (rgb.reshape(-1, 3)[::7] // 32)}
     assert len(quantised) > 12
+    close_notifications(page)
     time.sleep(1.0)
     # the committed picture is refreshed only on request (BEVERSE_UPDATE_DOCS=1), never as a side effect of tests
     shot = SCREENSHOT if os.environ.get("BEVERSE_UPDATE_DOCS") == "1" else tmp_path / SCREENSHOT.name
     shot.parent.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(shot))
+    page.screenshot(path=str(shot), timeout=180_000)
     assert shot.stat().st_size > 50_000
     assert not page.outside_requests, f"the viser page tried to reach {page.outside_requests[:3]}"
 
 
-def _pose_for_screenshot(view, random_weights: bool) -> None:
-    """A keyframe with real past frames; with random weights show the GT map and no motion (meaningless)."""
-    from viewers.viser_scene import MapMode, Overlay
+def close_notifications(page) -> None:
+    """Close the browser's own notices (e.g. viser's "software WebGL" warning in headless Chromium)."""
+    page.evaluate("() => document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")
+    time.sleep(1.5)  # the closing animation
 
+
+def _pose_for_screenshot(view, random_weights: bool) -> None:
+    """A keyframe with real past frames seen from the first view (the chase preset); with random weights show the
+    GT map and no motion (meaningless)."""
+    from viewers.viser_scene import INITIAL_PRESET, MapMode, Overlay
+
+    view.apply_preset(INITIAL_PRESET)
     n = view.refreshes
     view.c.sample.value = min(6, int(view.c.sample.max))
     if random_weights:

@@ -7,6 +7,7 @@ frame. Skipped when /usr/bin/chromium or playwright is missing."""
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 import time
 
@@ -50,6 +51,17 @@ def _click(page, text, exact=True):
     el = page.get_by_text(text, exact=exact).first
     el.wait_for(state="visible", timeout=180_000)
     el.click(timeout=180_000)
+
+
+def _docs_screenshot(page, name: str) -> None:
+    """docs/<name> on request (BEVERSE_UPDATE_DOCS=1), never as a side effect of a test run."""
+    if os.environ.get("BEVERSE_UPDATE_DOCS") != "1":
+        return
+    from test_viewers_browser import REPO, close_notifications
+
+    close_notifications(page)
+    time.sleep(2.0)
+    page.screenshot(path=str(REPO / "docs" / name), timeout=180_000)
 
 
 def _legends(page):
@@ -232,6 +244,7 @@ def test_depth_debugging_panels_are_full_size_and_a_camera_click_probes(page, ta
     shown = _wait(lambda: (lambda p: p if p and len(p) >= n_panels else None)(panels()), 120, "depth panels")
     for nat_w, nat_h, css_w, css_h in shown:
         assert css_w >= nat_w - 1 and css_h >= nat_h - 1, "shown at (at least) the network-input size"
+    _docs_screenshot(page, "viser_depth_debugging.png")
     metrics = view.c.depth_metrics.content
     if n_panels == 4:
         assert all(cam in metrics for cam in CAMERA_NAMES) and "AbsRel" in metrics and "δ<1.25" in metrics
@@ -266,6 +279,7 @@ def test_worst_frames_list_jumps_to_the_frame(page, tab_view):
     assert len(rows) == len(view._scene().sample_tokens)
     buttons = page.get_by_text(re.compile(r"^keyframe \d+ · "))
     buttons.first.wait_for(state="visible", timeout=60_000)
+    _docs_screenshot(page, "viser_worst_frames.png")
     label = buttons.first.inner_text()
     target = int(re.match(r"keyframe (\d+)", label).group(1))
     column = str(view.c.worst_sort.value)
