@@ -124,6 +124,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     start.add_argument("--init-from", type=cli_args.existing_file, default=None,
                         help="start from these weights (strict; e.g. the demo checkpoint) with a new optimizer and a "
                              "new schedule over --max-iters (fine-tuning); not with --resume")
+    parser.add_argument("--reinit", action="append", default=[], metavar="PATTERN",
+                        help="with --init-from: give the modules whose names match this glob (repeatable) their "
+                             "from-scratch initialisation, e.g. 'pts_bbox_head.task_decoders.3dod.task_heads.*.vel' "
+                             "(a training aid, not in the paper: revives a sub-head whose ReLUs died)")
     parser.add_argument("--swin-imagenet", type=cli_args.existing_file, default=None,
                         help="ImageNet backbone weights (official Swin release, or torchvision ResNet), non-strict")
     parser.add_argument("--cbgs", action="store_true", help="CBGS class-balanced resampling of the train set")
@@ -347,6 +351,33 @@ def forward_losses(model: nn.Module, cfg: BEVerseConfig, batch: Mapping[str, Any
 # ---------------------------------------------------------------------------------------------------------------
 # Model initialisation
 # ---------------------------------------------------------------------------------------------------------------
+def reinit_modules(model: BEVerse, patterns: Sequence[str], seed: int = 0) -> list[str]:
+    """Give every module of ``model`` whose qualified name matches one of the ``fnmatch`` ``patterns`` (and all of its
+    children) the parameters and buffers a from-scratch ``BEVerse(model.cfg)`` built under ``seed`` has (priors of
+    :func:`apply_prior_init` included). Returns the matched module names; ``ValueError`` if a pattern matches none."""
+    import fnmatch
+
+    names = [n for n, _ in model.named_modules() if n]
+    matched: list[str] = []
+    for pat in patterns:
+        hits = [n for n in names if fnmatch.fnmatchcase(n, pat)]
+        if not hits:
+            raise ValueError(f"--reinit {pat!r} matches no module of {model.cfg.name} "
+                             f"(module names look like {names[len(names) // 2]!r})")
+        matched += [n for n in hits if n not in matched]
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        fresh = BEVerse(model.cfg)
+        apply_prior_init(fresh)
+    fresh_state = fresh.state_dict()
+    own = model.state_dict()
+    with torch.no_grad():
+        for key, value in own.items():
+            if any(key.startswith(n + ".") for n in matched):
+                value.copy_(fresh_state[key].to(value.device, value.dtype))
+    return matched
+
+
 def load_imagenet_backbone(model: BEVerse, path: str | os.PathLike) -> tuple[list[str], list[str]]:
     """Non-strict ImageNet initialisation of ``model.img_backbone``: the official Microsoft Swin release
     (converted with ``convert_imagenet_swin``) for a Swin backbone, a torchvision state dict for ResNet.
@@ -449,6 +480,12 @@ class Trainer:
             module = BEVerse(cfg)
         if not getattr(args, "official_init", False) and not weights_loaded:
             apply_prior_init(module)
+        if getattr(args, "reinit", None):
+            if not getattr(args, "init_from", None):
+                raise ValueError("--reinit needs --init-from (it re-initialises part of loaded weights)")
+            names = reinit_modules(module, args.reinit, args.seed)
+            self._print(f"re-initialised {len(names)} modules from scratch: {', '.join(names[:8])}"
+                        + (" ..." if len(names) > 8 else ""))
         if args.swin_imagenet:
             missing, unexpected = load_imagenet_backbone(module, args.swin_imagenet)
             self._print(f"ImageNet backbone init from {args.swin_imagenet}: "

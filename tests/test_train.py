@@ -312,3 +312,38 @@ def test_init_from_weights_starts_a_new_schedule(tmp_path):
         assert torch.equal(v, src[k].to(v.dtype)), k  # loaded as is: no prior init applied on top
     with pytest.raises(SystemExit):
         _args(tmp_path / "c", "--init-from", str(weights), "--resume", str(weights))
+
+
+def test_reinit_gives_matched_modules_their_from_scratch_init(tmp_path):
+    from beverse.checkpoint import export_weights
+    from beverse.model.beverse import BEVerse
+    from beverse.train import apply_prior_init, reinit_modules
+
+    cfg = toy_config()
+    ds = FakeBEVDataset(cfg, n=2)
+    train(cfg, _args(tmp_path / "a", "--max-iters", "2"), dataset=ds, collate_fn=fake_collate)
+    weights = tmp_path / "w.pth"
+    export_weights(tmp_path / "a" / "latest.pth", weights, half=False)
+    pattern = "pts_bbox_head.task_decoders.3dod.task_heads.*.vel"
+    tuned = Trainer(cfg, _args(tmp_path / "b", "--max-iters", "2", "--init-from", str(weights), "--reinit", pattern,
+                               "--seed", "3"), dataset=ds, collate_fn=fake_collate)
+    torch.manual_seed(3)
+    fresh = BEVerse(cfg)
+    apply_prior_init(fresh)
+    trained = _checkpoint(weights)["state_dict"]
+    fresh_sd = fresh.state_dict()
+    n_reset = 0
+    for k, v in tuned.module.state_dict().items():
+        if ".vel." in k and "3dod.task_heads." in k:
+            assert torch.equal(v, fresh_sd[k]), k
+            n_reset += 1
+        else:
+            assert torch.equal(v, trained[k]), k
+    assert n_reset > 0
+    # the trained vel weights really differed from the fresh ones (so the check above can fail)
+    assert any(not torch.equal(trained[k], fresh_sd[k]) for k in trained if ".vel." in k and k.endswith("weight"))
+    with pytest.raises(ValueError, match="matches no module"):
+        reinit_modules(tuned.module, ["no.such.module"])
+    with pytest.raises(ValueError, match="--init-from"):
+        Trainer(cfg, _args(tmp_path / "c", "--max-iters", "2", "--reinit", pattern), dataset=ds,
+                collate_fn=fake_collate)
