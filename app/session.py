@@ -170,3 +170,7 @@ class ModelSession:
     def stats(self) -> dict[str, Any]:
         return {"totals": self.counters.snapshot(), "cache": dataclasses.asdict(self.cache.stats()),
                 "last_timings": dict(self.last_timings)}
+
+    def close(self) -> None:
+        """Stop the frame pipeline's helper thread (it is made again if the session is used afterwards)."""
+        self.pipeline.close()
