@@ -101,7 +101,7 @@ def test_annotation_contexts_name_and_colour_every_class(rrd):
         assert pred[i][1] == tuple(int(v) for v in class_colors(np.array([i]))[0])
         assert gt[i][1] == legend.gt_class_color(i)
         assert gt[i][1] != pred[i][1] and sum(gt[i][1]) > sum(pred[i][1]), "GT is the lighter colour"
-    maps = _context(rows, "/bev/map/map_pred")
+    maps = _context(rows, "/bev/map")  # the parent of map_pred and map_gt
     assert [maps[i][0] for i in range(len(MAP_CLASSES))] == [n.replace("_", " ") for n in MAP_CLASSES]
     assert maps[legend.MAP_NO_LABEL][0] == "no label"
     diff = _context(rows, "/bev/map/map_diff")

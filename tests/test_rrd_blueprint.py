@@ -29,7 +29,7 @@ def activation_commands(path) -> list[tuple[str, str, bool, bool]]:
 
 def test_recording_opens_with_the_studio_blueprint_active(tmp_path):
     path = tmp_path / "empty.rrd"
-    assert write_recording([], path) == 0  # the blueprint is written before (and independently of) any frame
+    assert write_recording([], path) == 0  # the blueprint is written independently of any frame
     reader = RrdReader(str(path))
     blueprints = reader.blueprints()
     assert len(blueprints) == 1 and blueprints[0].application_id == APPLICATION_ID

@@ -76,7 +76,7 @@ def check_content(path: Path, n_frames: int, gt_per_frame: int | None = 2) -> No
     assert _values(cols["/depth/CAM_FRONT/probe"], "BarChart:values")
     assert _values(cols["/metrics/map_iou/mean"], "Scalars:scalars")
     assert "/world/ego/car" in cols
-    for ent in ("/world/ego/pred_boxes", "/world/ego/gt_boxes", "/bev/map/map_pred", "/bev/map/map_diff"):
+    for ent in ("/world/ego/pred_boxes", "/world/ego/gt_boxes", "/bev/map", "/bev/map/map_diff"):
         assert _values(cols[ent], "AnnotationContext:context"), ent
 
 

@@ -46,7 +46,6 @@ def write_recording(frames: Iterable[StudioFrame], path: str | os.PathLike, scor
     rec = rr.RecordingStream(APPLICATION_ID)
     memory = rec.memory_recording()
     try:
-        rec.send_blueprint(blueprint(), make_active=True, make_default=True)  # opens with the studio layout
         log_static(rec)
         metrics = SceneMetrics()
         for frame in frames:
@@ -54,6 +53,10 @@ def write_recording(frames: Iterable[StudioFrame], path: str | os.PathLike, scor
             count += 1
             if on_frame is not None:
                 on_frame(frame)
+        # the studio layout, active when the file opens; written after the data: rerun 0.46.1's web viewer, fed a
+        # file whose blueprint comes first (``?url=http://.../FILE.rrd``), stalled after the first chunk in
+        # headless Chromium, and loaded the data when the blueprint came last
+        rec.send_blueprint(blueprint(), make_active=True, make_default=True)
         rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
         data = memory.drain_as_bytes()
     finally:

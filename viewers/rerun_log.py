@@ -20,8 +20,9 @@ Entities (ego frame of the present keyframe, ``world`` is right-handed z-up, met
   ``world/ego/pred_velocity`` (Arrows3D), ``world/ego/lifted_points`` (Points3D coloured by depth probability),
   ``world/ego/trajectories`` (LineStrips3D), ``world/ego/motion_now`` (instance centres at the horizon step);
 * ``world/ego/ground/<layer>`` textured ground quads (z = 0) of the BEV layers (map prediction shown by default);
-* ``bev/<task>/<layer>`` BEV pictures (forward up, ego-left on the left); the class maps (map pred / GT / diff,
-  motion instances) as SegmentationImage with class ids (hover names the class), the others as RGB; motion
+* ``bev/<task>/<layer>`` BEV pictures (forward up, ego-left on the left) as RGB; the class maps (map pred / GT /
+  diff, motion instances) also as SegmentationImage with class ids (hover names the class; the map-class
+  annotation context sits on ``bev/map``, the parent of map pred and GT); motion
   layers per ``horizon`` step; ``bev/<task>/overlay/{grid,ticks,ego}``: metric grid every
   :data:`GRID_STEP_M` m with labelled lines and the ego footprint, in the pixels of that task's pictures;
 * ``depth/<CAM>/{expected,gt,abs_error}`` (DepthImage, metres, network-input size: hover reads metres),
@@ -97,6 +98,11 @@ WORST_FRAMES_BY: tuple[tuple[str, str], ...] = (("map_iou/mean", "lowest mean ma
                                                 ("det/fn", "most missed GT boxes"),
                                                 ("depth/abs_rel", "highest depth AbsRel (all cameras)"))
 WORST_FRAMES_N = 10
+
+
+MAP_CONTEXT_ENTITY = "bev/map"
+"""Where the map-class annotation context is logged: the parent of ``map_pred`` and ``map_gt`` (``map_diff`` has
+its own outcome context, closer to it)."""
 
 
 def bev_entity(layer: BevLayer) -> str:
@@ -226,9 +232,13 @@ def log_static(rec: rr.RecordingStream) -> None:
     the legend pictures and the names of the per-camera depth series."""
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("world/ego/car", rr.Asset3D(contents=ego_car_glb(), media_type="model/gltf-binary"), static=True)
+    shared_map = {bev_entity(BevLayer.MAP_PRED), bev_entity(BevLayer.MAP_GT)}
     for path, ctx in legend.annotation_contexts().items():
-        if not path.startswith("world/ego/cameras/"):  # the cameras draw the projected 3D boxes (own contexts)
-            rec.log(path, ctx, static=True)
+        if path.startswith("world/ego/cameras/"):  # the cameras show the 3D boxes (contexts of world/ego/*_boxes)
+            continue
+        if path in shared_map:  # map pred and GT: one context on their parent (rerun looks contexts up the tree)
+            path = MAP_CONTEXT_ENTITY
+        rec.log(path, ctx, static=True)
     rec.log("legend/studio", rr.Image(legend_picture(STUDIO_LEGENDS, 980)), static=True)
     rec.log("legend/depth", rr.Image(legend_picture(DEPTH_LEGENDS, 500)), static=True)
     cam_cols = class_colors(np.arange(len(CAMERA_NAMES)) * 2)  # six distinct hues
