@@ -357,3 +357,23 @@ def test_motion_postprocess_end_to_end():
     assert out_seg.shape == (1, 2, 1, 8, 8) and inst.shape == (1, 2, 8, 8)
     assert inst[0, 0, 2:4, 2:4].eq(1).all() and inst[0, 1, 2:4, 3:5].eq(1).all()
     assert inst.sum() == 8
+
+
+def test_iou_upper_bound_is_an_upper_bound_and_tight_for_aligned_boxes():
+    """The NMS pair filter: bound >= exact rotated IoU for every pair (random boxes, all yaws), == IoU for
+    axis-aligned boxes (their bounding boxes are themselves), 0 for disjoint boxes."""
+    from beverse.postprocess.detection import iou_upper_bound, rotated_iou
+
+    g = torch.Generator().manual_seed(7)
+    n = 120
+    bev = torch.cat([torch.rand(n, 2, generator=g) * 12, 0.3 + torch.rand(n, 2, generator=g) * 5,
+                     (torch.rand(n, 1, generator=g) - 0.5) * 2 * math.pi], 1)
+    exact = rotated_iou(bev, bev).double()
+    bound = iou_upper_bound(bev)
+    assert (exact > 0.05).sum() > 200  # enough overlapping pairs for the check to mean something
+    assert bool((bound >= exact - 1e-6).all())
+    aligned = bev.clone()
+    aligned[:, 4] = 0.0
+    assert torch.allclose(iou_upper_bound(aligned), rotated_iou(aligned, aligned).double(), atol=1e-6)
+    far = torch.tensor([[0.0, 0.0, 2.0, 1.0, 0.3], [10.0, 0.0, 2.0, 1.0, 0.0]])
+    assert float(iou_upper_bound(far)[0, 1]) == 0.0

@@ -144,6 +144,24 @@ def pairwise_sq_dist(pts: torch.Tensor) -> torch.Tensor:
     return dx * dx + dy * dy
 
 
+def iou_upper_bound(bev: torch.Tensor) -> torch.Tensor:
+    """``bev [N, 5]`` (x, y, x_size, y_size, yaw) -> ``[N, N]`` float64 upper bound of the pairwise rotated IoU:
+    ``U / (A + B - U)`` with ``U = min(A, B, overlap area of the axis-aligned bounding boxes)`` (0 for disjoint
+    boxes). A cheap filter: pairs with a bound at or below the NMS threshold need no exact IoU."""
+    b = bev.to(torch.float64)
+    c, s = torch.cos(b[:, 4]).abs(), torch.sin(b[:, 4]).abs()
+    hx, hy = b[:, 2] / 2, b[:, 3] / 2
+    ex, ey = c * hx + s * hy, s * hx + c * hy  # half extents of the axis-aligned bounding box
+    x, y = b[:, 0], b[:, 1]
+    wx = (torch.minimum((x + ex)[:, None], (x + ex)[None, :])
+          - torch.maximum((x - ex)[:, None], (x - ex)[None, :])).clamp(min=0)
+    wy = (torch.minimum((y + ey)[:, None], (y + ey)[None, :])
+          - torch.maximum((y - ey)[:, None], (y - ey)[None, :])).clamp(min=0)
+    area = b[:, 2] * b[:, 3]
+    bound = torch.minimum(wx * wy, torch.minimum(area[:, None], area[None, :]))
+    return bound / (area[:, None] + area[None, :] - bound).clamp(min=1e-8)
+
+
 def rotate_nms(bev: torch.Tensor, scores: torch.Tensor, iou_threshold: float, pre_max_size: int | None = None,
                post_max_size: int | None = None) -> torch.Tensor:
     """Greedy NMS on rotated BEV boxes ``bev [N, 5]`` (x, y, x_size, y_size, yaw).
@@ -157,12 +175,11 @@ def rotate_nms(bev: torch.Tensor, scores: torch.Tensor, iou_threshold: float, pr
         order = order[:pre_max_size]
     cand = bev[order]
     n = cand.shape[0]
-    # Exact IoU only for the pairs (i < j) whose circumscribed circles overlap; every other pair has IoU 0. Then
-    # the greedy pass is a boolean-matrix walk: a kept box suppresses its later over-threshold partners.
-    centres = cand[:, :2].to(torch.float64)
-    radii = 0.5 * torch.hypot(cand[:, 2], cand[:, 3]).to(torch.float64)
-    d2 = pairwise_sq_dist(centres)
-    near = torch.triu(d2 < (radii[:, None] + radii[None, :]) ** 2, diagonal=1)
+    # Exact IoU only for the pairs (i < j) that can exceed the threshold: IoU = I / (A + B - I) grows with the
+    # intersection I, and I is at most min(A, B, area of the overlap of the two boxes' axis-aligned bounding boxes);
+    # a pair whose bound is <= the threshold cannot be suppressed (disjoint boxes have bound 0). Then the greedy pass
+    # is a boolean-matrix walk: a kept box suppresses its later over-threshold partners.
+    near = torch.triu(iou_upper_bound(cand) > iou_threshold * (1 - 1e-6) - 1e-12, diagonal=1)
     ii, jj = torch.nonzero(near, as_tuple=True)
     over = np.zeros((n, n), dtype=bool)
     if ii.numel():
