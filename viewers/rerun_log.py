@@ -233,11 +233,13 @@ def log_static(rec: rr.RecordingStream) -> None:
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("world/ego/car", rr.Asset3D(contents=ego_car_glb(), media_type="model/gltf-binary"), static=True)
     shared_map = {bev_entity(BevLayer.MAP_PRED), bev_entity(BevLayer.MAP_GT)}
+    contexts: dict[str, object] = {}
     for path, ctx in legend.annotation_contexts().items():
         if path.startswith("world/ego/cameras/"):  # the cameras show the 3D boxes (contexts of world/ego/*_boxes)
             continue
-        if path in shared_map:  # map pred and GT: one context on their parent (rerun looks contexts up the tree)
-            path = MAP_CONTEXT_ENTITY
+        # map pred and GT (the same classes): one context on their parent (rerun looks contexts up the tree)
+        contexts[MAP_CONTEXT_ENTITY if path in shared_map else path] = ctx
+    for path, ctx in contexts.items():
         rec.log(path, ctx, static=True)
     rec.log("legend/studio", rr.Image(legend_picture(STUDIO_LEGENDS, 980)), static=True)
     rec.log("legend/depth", rr.Image(legend_picture(DEPTH_LEGENDS, 500)), static=True)
