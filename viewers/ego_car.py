@@ -50,11 +50,11 @@ def ego_car_mesh() -> trimesh.Trimesh:
     light_z = WHEEL_RADIUS * 0.6 + body_h * 0.65
     for y in (-(WIDTH / 2 - 0.3), WIDTH / 2 - 0.3):
         head = trimesh.creation.box(extents=(0.08, 0.45, 0.18))
-        head.apply_translation((front + 0.03, y, light_z))
+        head.apply_translation((front - 0.03, y, light_z))  # 1 cm proud of the body
         tail = trimesh.creation.box(extents=(0.08, 0.45, 0.15))
-        tail.apply_translation((back - 0.03, y, light_z))
+        tail.apply_translation((back + 0.03, y, light_z))
         parts += [_coloured(head, HEADLIGHT_RGB), _coloured(tail, TAILLIGHT_RGB)]
-    parts.append(_coloured(_roof_arrow(WHEEL_RADIUS * 0.6 + body_h + cabin_h + 0.02), ARROW_RGB))
+    parts.append(_coloured(_roof_arrow(WHEEL_RADIUS * 0.6 + body_h + cabin_h + 0.01), ARROW_RGB))
     for x in (0.0, WHEELBASE):
         for y in (-(WIDTH - WHEEL_WIDTH) / 2, (WIDTH - WHEEL_WIDTH) / 2):
             wheel = trimesh.creation.cylinder(radius=WHEEL_RADIUS, height=WHEEL_WIDTH, sections=16)
