@@ -9,6 +9,17 @@ which only the nodes whose pieces changed are sent (:class:`viewers.viser_scene.
 cached camera part and recomputed only when its camera, pixel or sample changes. Each tab has its own grids and
 switches, starting from the backend's default grids, and its own rerun recording (``backend.publish`` with the
 tab's client name ``viser-<id>``; the publisher logs on its own thread, never on the model worker).
+
+What a tab shows (GUI): camera presets (:class:`viewers.viser_scene.CameraPreset`; the first view is a chase view
+centred on the ego); a **Legend** folder for every visible layer and box colour (:func:`viewers.legend.
+legend_panel_html`, following the visible layers); grid ranges and cell sizes in metres beside their sliders and
+the horizon in seconds; the stats as tables; and a standalone left panel (folded at start) with a **Depth
+debugging** tab (one camera's expected depth, entropy, GT depth and absolute error at network-input size with
+colour bars, per-camera AbsRel / RMSE / delta < 1.25 of the frame and of the scene, every camera's probe
+distribution) and a **Worst frames** tab (metrics of every keyframe of the scene on request, with progress, cached,
+sorted worst first by a chosen column, one button per row jumps to that keyframe). Clicking a camera image on its
+frustum (or the ground) probes that pixel. Arrow keys on a focused GUI control do not move the 3D camera
+(:data:`KEYBOARD_GUARD_HTML` says why this needs a page-side listener).
 """
 from __future__ import annotations
 
