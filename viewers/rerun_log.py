@@ -417,7 +417,8 @@ def _picture_uv(grid: BEVGrid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def log_bev_overlay(rec: rr.RecordingStream, task: str, grid: BEVGrid) -> None:
-    """The metric grid (every :data:`GRID_STEP_M` m, lines labelled "x +20 m" / "y -10 m" at the picture's edge)
+    """The metric grid (every :data:`GRID_STEP_M` m; lines labelled "x +20 m" / "y -10 m" at the picture's edge,
+    every other line on grids wider than 60 m)
     and the ego footprint (rectangle + nose triangle) in the pixels of ``task``'s BEV pictures."""
     (x0, x1, _), (y0, y1, _) = grid.xbound[:3], grid.ybound[:3]
     xs = np.arange(np.ceil(x0 / GRID_STEP_M), np.floor(x1 / GRID_STEP_M) + 1) * GRID_STEP_M
@@ -427,10 +428,15 @@ def log_bev_overlay(rec: rr.RecordingStream, task: str, grid: BEVGrid) -> None:
     widths = [0.6 if abs(v) > 1e-6 else 1.2 for v in list(xs) + list(ys)]
     rec.log(f"{overlay_entity(task)}/grid", rr.LineStrips2D(lines, colors=GRID_COLOR, radii=np.asarray(widths) / 2,
                                                            draw_order=20.0))
-    tick_pos = [_picture_uv(grid, np.array(x), np.array(y1 - 0.02 * (y1 - y0))) for x in xs if abs(x) > 1e-6]
-    tick_lab = [f"x {x:+.0f} m" for x in xs if abs(x) > 1e-6]
-    tick_pos += [_picture_uv(grid, np.array(x0 + 0.02 * (x1 - x0)), np.array(y)) for y in ys if abs(y) > 1e-6]
-    tick_lab += [f"y {y:+.0f} m" for y in ys if abs(y) > 1e-6]
+    def labelled(vals: np.ndarray, span: float) -> list[float]:  # every line, or every other one on wide grids
+        step = GRID_STEP_M if span <= 6 * GRID_STEP_M else 2 * GRID_STEP_M
+        return [float(v) for v in vals if abs(v) > 1e-6 and abs(v / step - round(v / step)) < 1e-6]
+
+    lx, ly = labelled(xs, x1 - x0), labelled(ys, y1 - y0)
+    tick_pos = [_picture_uv(grid, np.array(x), np.array(y1 - 0.02 * (y1 - y0))) for x in lx]
+    tick_lab = [f"x {x:+.0f} m" for x in lx]
+    tick_pos += [_picture_uv(grid, np.array(x0 + 0.02 * (x1 - x0)), np.array(y)) for y in ly]
+    tick_lab += [f"y {y:+.0f} m" for y in ly]
     rec.log(f"{overlay_entity(task)}/ticks", rr.Points2D(np.asarray(tick_pos, np.float32).reshape(-1, 2),
                                                         labels=tick_lab, colors=GRID_COLOR, radii=0.5,
                                                         show_labels=True, draw_order=21.0))
