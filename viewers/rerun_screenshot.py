@@ -1,6 +1,11 @@
 """Screenshot of a ``.rrd`` recording in rerun's web viewer, taken in headless Chromium (software WebGL).
 
-``python -m viewers.rerun_screenshot FILE.rrd OUT.png [--tab depth] [--wait 90]`` starts rerun's web viewer (the
+``python -m viewers.rerun_screenshot --scene scene-0655 --samples 4:5 OUT.png [--depth-tab]`` (how
+``docs/studio_rerun.png`` was taken) runs the nano checkpoint on ``sample_data`` through the frame pipeline and
+streams the keyframes live into the web viewer (:class:`viewers.rerun_live.RerunLive`, which sends the studio
+blueprint as the default of the stream), as ``beverse serve`` does: :func:`live_screenshot`.
+
+``python -m viewers.rerun_screenshot --rrd FILE.rrd OUT.png [--tab depth] [--wait 90]`` starts rerun's web viewer (the
 CLI of the rerun-sdk wheel, :class:`viewers.rerun_live.RerunLive`, loopback), serves the file over HTTP on loopback
 (with the CORS header the viewer's fetch needs), opens ``viewer?url=http://.../FILE.rrd`` in Chromium at ``--width`` x ``--height``, waits ``--wait`` seconds (software WebGL on a loaded CPU is slow:
 the viewer has to download the wasm, decode the recording and draw every view), optionally clicks a tab of the
@@ -95,17 +100,82 @@ def screenshot(rrd: Path, out: Path, tab: str | None = None, wait_s: float = 90.
     return out
 
 
+DEPTH_TAB_XY = (110, 50)
+"""Where the blueprint's "depth" tab title sits in the viewer page (pixels; rerun 0.46.1's layout)."""
+
+
+def live_screenshot(frames, out: Path, wait_s: float = 170.0, depth_tab: bool = False, width: int = 1600,
+                    height: int = 1000) -> list[Path]:
+    """Stream ``frames`` (:class:`viewers.frame.StudioFrame`) live into the web viewer, wait ``wait_s`` (software
+    WebGL ingests and draws slowly), save ``out`` and, with ``depth_tab``, ``<out>_depth.png`` of the depth tab."""
+    from playwright.sync_api import sync_playwright
+
+    from viewers.rerun_live import RerunLive
+
+    live = RerunLive("127.0.0.1", _free_port(), _free_port()).start()
+    shots = [Path(out)]
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=FLAGS)
+            page = browser.new_page(viewport={"width": width, "height": height})
+            page.goto(live.viewer_url, timeout=120_000)
+            _keep_painting(page, 15.0, width, height)
+            for f in frames:
+                live.log(f)
+            _keep_painting(page, wait_s, width, height)
+            Path(out).parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(out), timeout=280_000)
+            if depth_tab:
+                page.mouse.click(*DEPTH_TAB_XY)
+                _keep_painting(page, wait_s / 2, width, height)
+                shots.append(Path(out).with_name(Path(out).stem + "_depth.png"))
+                page.screenshot(path=str(shots[-1]), timeout=280_000)
+            browser.close()
+    finally:
+        live.stop()
+    return shots
+
+
+def scene_frames(scene: str, samples: str, dataroot: Path = Path("sample_data"), version: str = "v1.0-mini",
+                 config: str = "nano", checkpoint: Path | None = Path("sample_data/checkpoints/nano.pth")) -> list:
+    """The frames of ``samples`` (``A:B``) of ``scene`` through the studio's frame pipeline (CPU, fp32)."""
+    import torch
+
+    from beverse.config import get_config
+    from beverse.data.dataset import BEVerseDataset
+    from beverse.loading import load_model
+    from viewers.dataset_view import DatasetView
+    from viewers.pipeline import FramePipeline
+    from viewers.record_cli import find_scene, parse_range
+
+    torch.set_num_threads(min(torch.get_num_threads(), 2))
+    cfg = get_config(config)
+    dataset = BEVerseDataset(dataroot, version, cfg, split=None, train=False)
+    _, _, tokens = find_scene(scene, dataset.scenes)
+    loaded = load_model(cfg, checkpoint if checkpoint is not None and Path(checkpoint).exists() else None, "cpu",
+                        "fp32")
+    pipeline = FramePipeline(loaded.model, DatasetView(dataset), random_weights=loaded.random_weights,
+                             autocast=loaded.autocast)
+    return [pipeline.frame(tokens[i]) for i in parse_range(samples, len(tokens))]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("rrd", type=Path)
     ap.add_argument("out", type=Path)
+    ap.add_argument("--rrd", type=Path, default=None, help="open this recording (else --scene is streamed live)")
+    ap.add_argument("--scene", default="scene-0655")
+    ap.add_argument("--samples", default="4:5")
+    ap.add_argument("--depth-tab", action="store_true", help="also <out>_depth.png of the depth tab (live)")
     ap.add_argument("--tab", default=None, help="click this blueprint tab first (e.g. depth, scene)")
-    ap.add_argument("--wait", type=float, default=90.0, help="seconds to let the viewer load and draw")
-    ap.add_argument("--width", type=int, default=1920)
-    ap.add_argument("--height", type=int, default=1080)
+    ap.add_argument("--wait", type=float, default=170.0, help="seconds to let the viewer load and draw")
+    ap.add_argument("--width", type=int, default=1600)
+    ap.add_argument("--height", type=int, default=1000)
     ap.add_argument("--http", action="store_true", help="let the viewer fetch the file instead of streaming it")
     a = ap.parse_args(argv)
-    print(screenshot(a.rrd, a.out, a.tab, a.wait, a.width, a.height, stream=not a.http))
+    if a.rrd is None:
+        print(live_screenshot(scene_frames(a.scene, a.samples), a.out, a.wait, a.depth_tab, a.width, a.height))
+    else:
+        print(screenshot(a.rrd, a.out, a.tab, a.wait, a.width, a.height, stream=not a.http))
     return 0
 
 
