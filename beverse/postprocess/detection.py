@@ -144,6 +144,22 @@ def pairwise_sq_dist(pts: torch.Tensor) -> torch.Tensor:
     return dx * dx + dy * dy
 
 
+def greedy_keep(suppresses: np.ndarray, max_keep: int | None = None) -> list[int]:
+    """The greedy NMS walk over boxes already in score order: box i is kept unless an earlier kept box suppresses it
+    (``suppresses [N, N]`` bool, row = the suppressing box, only i < j used); stops after ``max_keep`` kept boxes.
+    Returns the kept positions in order."""
+    suppressed = np.zeros(suppresses.shape[0], dtype=bool)
+    keep: list[int] = []
+    for i in range(suppresses.shape[0]):
+        if suppressed[i]:
+            continue
+        keep.append(i)
+        if max_keep is not None and len(keep) >= max_keep:
+            break
+        suppressed |= suppresses[i]
+    return keep
+
+
 def iou_upper_bound(bev: torch.Tensor) -> torch.Tensor:
     """``bev [N, 5]`` (x, y, x_size, y_size, yaw) -> ``[N, N]`` float64 upper bound of the pairwise rotated IoU:
     ``U / (A + B - U)`` with ``U = min(A, B, overlap area of the axis-aligned bounding boxes)`` (0 for disjoint
@@ -185,15 +201,7 @@ def rotate_nms(bev: torch.Tensor, scores: torch.Tensor, iou_threshold: float, pr
     if ii.numel():
         hit = (rotated_iou_pairs(cand[ii], cand[jj]) > iou_threshold).cpu().numpy()
         over[ii.cpu().numpy()[hit], jj.cpu().numpy()[hit]] = True
-    suppressed = np.zeros(n, dtype=bool)
-    keep: list[int] = []
-    for i in range(n):
-        if suppressed[i]:
-            continue
-        keep.append(i)
-        if post_max_size is not None and len(keep) >= post_max_size:
-            break
-        suppressed |= over[i]
+    keep = greedy_keep(over, post_max_size)
     return order[torch.tensor(keep, dtype=torch.long, device=bev.device)]
 
 
@@ -203,18 +211,8 @@ def circle_nms(centres: torch.Tensor, scores: torch.Tensor, sq_dist_threshold: f
     <= ``sq_dist_threshold`` (m^2). ``centres [N, 2]``; returns kept indices in score order."""
     order = torch.argsort(scores, descending=True, stable=True)
     pts = centres[order].to(torch.float64)
-    n = pts.shape[0]
     close = torch.triu(pairwise_sq_dist(pts) <= sq_dist_threshold, diagonal=1)
-    close_np = close.cpu().numpy()
-    suppressed = np.zeros(n, dtype=bool)
-    keep: list[int] = []
-    for i in range(n):
-        if suppressed[i]:
-            continue
-        keep.append(i)
-        suppressed |= close_np[i]
-    if post_max_size is not None:
-        keep = keep[:post_max_size]
+    keep = greedy_keep(close.cpu().numpy(), post_max_size)
     return order[torch.tensor(keep, dtype=torch.long, device=centres.device)]
 
 

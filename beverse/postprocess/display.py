@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from beverse.postprocess.detection import Detections, pairwise_sq_dist, rotated_iou
+from beverse.postprocess.detection import Detections, greedy_keep, pairwise_sq_dist, rotated_iou
 
 __all__ = ["DisplayDedupConfig", "DISPLAY_DEDUP_OFF", "dedupe_for_display"]
 
@@ -57,12 +57,6 @@ def dedupe_for_display(det: Detections, cfg: DisplayDedupConfig) -> Detections:
     close = (pairwise_sq_dist(bev[:, :2]) < cfg.same_class_distance ** 2).cpu().numpy()
     same = (labels[:, None] == labels[None, :]).cpu().numpy()
     dup = np.triu(over | (close & same), k=1)
-    suppressed = np.zeros(n, dtype=bool)
-    keep: list[int] = []
-    for i in range(n):
-        if suppressed[i]:
-            continue
-        keep.append(i)
-        suppressed |= dup[i]
+    keep = greedy_keep(dup)
     idx = order[torch.tensor(keep, dtype=torch.long, device=order.device)]
     return Detections(det.boxes[idx], det.scores[idx], det.labels[idx])
