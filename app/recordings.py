@@ -24,8 +24,8 @@ def _slug(text: str) -> str:
 
 
 DEFAULT_QUOTA_BYTES = 1 << 30
-"""Default byte quota of the recordings folder (``beverse serve --recordings-quota-mb``, 1024 MiB: some 500
-recordings of a 40-keyframe scene at ~2 MB each)."""
+"""Default byte quota of the recordings folder (``beverse serve --recordings-quota-mb``, 1024 MiB: some 55
+recordings of a 40-keyframe scene at ~18.5 MiB each, measured with the depth tab and legends logged)."""
 
 
 class QuotaExceeded(OSError):

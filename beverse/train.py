@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fnmatch
 import json
 import math
 import os
@@ -355,8 +356,6 @@ def reinit_modules(model: BEVerse, patterns: Sequence[str], seed: int = 0) -> li
     """Give every module of ``model`` whose qualified name matches one of the ``fnmatch`` ``patterns`` (and all of its
     children) the parameters and buffers a from-scratch ``BEVerse(model.cfg)`` built under ``seed`` has (priors of
     :func:`apply_prior_init` included). Returns the matched module names; ``ValueError`` if a pattern matches none."""
-    import fnmatch
-
     names = [n for n, _ in model.named_modules() if n]
     matched: list[str] = []
     for pat in patterns:

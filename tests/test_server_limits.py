@@ -1,6 +1,6 @@
 """Load shedding and bounds of a real ``beverse serve`` process on 127.0.0.1 (sample_data, nano, viewers off,
-``--max-queue 2``, a 2 MiB recordings quota): the model queue is bounded (503 + ``Retry-After``), cached answers
-never wait behind model work, abandoned predicts and recordings are cancelled, recordings cannot starve the image
+``--max-queue 2``, an 8 MiB recordings quota; a 4-keyframe recording is ~2.6 MiB): the model queue is bounded
+(503 + ``Retry-After``), cached answers never wait behind model work, abandoned predicts and recordings are cancelled, recordings cannot starve the image
 encoding, the recordings folder has a quota (507) and a DELETE, and no reply echoes a huge input (issue 14, items
 3 to 6)."""
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 
 from test_server_lifecycle import Serve, free_ports
 
-QUOTA_MB = 2
+QUOTA_MB = 8
 
 
 @pytest.fixture(scope="module")
