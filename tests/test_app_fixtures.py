@@ -254,3 +254,27 @@ def primed_model(cfg_name: str = "nano", seed: int = 0):
         m["segmentation"][-1].bias.copy_(torch.tensor([-3.0, 3.0]))
         m["instance_center"][-1].bias.fill_(1.0)
     return model
+
+
+class BackboneImages:
+    """Images through the image backbone (a forward pre-hook on ``img_backbone``)."""
+
+    def __init__(self, model) -> None:
+        self.images = 0
+        self._h = model.img_backbone.register_forward_pre_hook(self._count)
+
+    def _count(self, _module, args) -> None:
+        self.images += int(args[0].shape[0])
+
+    def remove(self) -> None:
+        self._h.remove()
+
+
+def two_predicted_frames(root: Path) -> list:
+    """Studio frames of keyframes 1 and 2 of the fake dataset written under ``root`` (primed nano, random weights):
+    a scene start and the next keyframe, what the rerun logging tests record."""
+    from app.dataset_view import DatasetView
+    from app.session import ModelSession
+
+    session = ModelSession(primed_model(), DatasetView(FakeDataset(root=root / "data")), random_weights=True)
+    return [session.predict(t).frame for t in ("sample-0-1", "sample-0-2")]

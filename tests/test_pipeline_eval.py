@@ -17,25 +17,12 @@ from beverse.data.dataset import BEVerseDataset
 from beverse.evaluate import DEMO_CHECKPOINT, RESULTS_FILE, evaluate, streamable
 from beverse.loading import load_model
 from beverse.streaming import StreamingForward
+from test_app_fixtures import BackboneImages
 
 REPO = Path(__file__).resolve().parents[1]
 DATAROOT = REPO / "sample_data"
 N = 5
 """Keyframes evaluated: the first 5 of the first scene (its first keyframe has no past frame in the scene)."""
-
-
-class BackboneImages:
-    """Images through the image backbone (a forward pre-hook on ``img_backbone``)."""
-
-    def __init__(self, model) -> None:
-        self.images = 0
-        self._h = model.img_backbone.register_forward_pre_hook(self._count)
-
-    def _count(self, _module, args) -> None:
-        self.images += int(args[0].shape[0])
-
-    def remove(self) -> None:
-        self._h.remove()
 
 
 @pytest.fixture(scope="module")

@@ -7,27 +7,13 @@ import torch
 
 from beverse.data.dataset import collate
 from beverse.streaming import StreamingForward, frame_keys_of, item_frames
-from test_app_fixtures import FakeDataset, primed_model
+from test_app_fixtures import BackboneImages, FakeDataset, primed_model
 
 
 @pytest.fixture(scope="module")
 def model():
     torch.set_num_threads(2)
     return primed_model()
-
-
-class EncoderCalls:
-    """Images through the image backbone (a forward pre-hook on ``img_backbone``)."""
-
-    def __init__(self, model) -> None:
-        self.images = 0
-        self._h = model.img_backbone.register_forward_pre_hook(self._count)
-
-    def _count(self, _module, args) -> None:
-        self.images += int(args[0].shape[0])
-
-    def remove(self) -> None:
-        self._h.remove()
 
 
 def _same(a, b) -> bool:
@@ -57,7 +43,7 @@ def test_a_scene_encodes_six_images_per_keyframe(model):
     """5 keyframes of one scene: 5 x 6 images through the encoder (a forward per keyframe would be 5 x 18)."""
     ds = FakeDataset(n_scenes=1, n_samples=5)
     stream = StreamingForward(model)
-    calls = EncoderCalls(model)
+    calls = BackboneImages(model)
     try:
         for i in range(5):
             stream.forward_item(ds.load_sample(f"sample-0-{i}"))

@@ -16,10 +16,8 @@ import pytest
 import torch
 from rerun.chunk import RrdReader
 
-from app.dataset_view import DatasetView
-from app.session import ModelSession
 from beverse.config import CAMERA_NAMES, CLASS_NAMES, MAP_CLASSES
-from test_app_fixtures import FakeDataset, primed_model
+from test_app_fixtures import two_predicted_frames
 from test_rrd_blueprint import activation_commands
 from viewers import legend
 from viewers.colors import class_colors
@@ -36,9 +34,7 @@ THRESHOLD = 0.05
 @pytest.fixture(scope="module")
 def frames(tmp_path_factory):
     torch.set_num_threads(2)
-    root = tmp_path_factory.mktemp("views")
-    session = ModelSession(primed_model(), DatasetView(FakeDataset(root=root / "data")), random_weights=True)
-    return [session.predict(t).frame for t in ("sample-0-1", "sample-0-2")]
+    return two_predicted_frames(tmp_path_factory.mktemp("views"))
 
 
 @pytest.fixture(scope="module")

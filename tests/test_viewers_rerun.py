@@ -13,10 +13,8 @@ import pytest
 import torch
 from rerun.chunk import RrdReader
 
-from app.dataset_view import DatasetView
-from app.session import ModelSession
 from beverse.config import CAMERA_NAMES
-from test_app_fixtures import FakeDataset, free_port, primed_model
+from test_app_fixtures import free_port, two_predicted_frames
 from viewers.record import write_recording
 from viewers.rerun_live import RerunLive, rerun_executable
 
@@ -24,9 +22,7 @@ from viewers.rerun_live import RerunLive, rerun_executable
 @pytest.fixture(scope="module")
 def frames(tmp_path_factory):
     torch.set_num_threads(2)
-    root = tmp_path_factory.mktemp("rerun")
-    session = ModelSession(primed_model(), DatasetView(FakeDataset(root=root / "data")), random_weights=True)
-    return [session.predict(t).frame for t in ("sample-0-1", "sample-0-2")]
+    return two_predicted_frames(tmp_path_factory.mktemp("rerun"))
 
 
 def _columns(path: Path) -> dict[str, list]:
