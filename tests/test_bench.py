@@ -139,16 +139,21 @@ def test_thread_cpu_names_the_thread_that_burned_it():
 
     from bench.studio import cpu_delta, thread_cpu
 
+    spun, release = threading.Event(), threading.Event()
+
     def spin() -> None:
         t0 = time.thread_time()
         while time.thread_time() - t0 < 0.3:
             pass
+        spun.set()
+        release.wait(60)  # stay alive until read: an ended thread leaves /proc/self/task
+
     before = thread_cpu()
     t = threading.Thread(target=spin, name="cpu-burner")
     t.start()
-    while t.is_alive():
-        after = thread_cpu()  # read while it still exists (an ended thread leaves /proc/self/task)
-        time.sleep(0.02)
+    assert spun.wait(60)
+    after = thread_cpu()
+    release.set()
     t.join()
     used = cpu_delta(after, before)
-    assert used.get("cpu-burner", 0.0) >= 150.0, used  # >= half of its 300 ms (10 ms ticks, last read early)
+    assert used.get("cpu-burner", 0.0) >= 280.0, used  # its 300 ms of CPU, to the 10 ms tick
