@@ -65,6 +65,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"(default {DEFAULT_MAX_PENDING})")
     parser.add_argument("--threads", type=cli_args.int_at_least(1, 1024), default=None,
                         help="torch CPU threads (default: up to 2)")
+    parser.add_argument("--raw-boxes", action="store_true",
+                        help="draw the boxes as the official post-processing decodes them (no display-only removal of "
+                             "duplicates, docs/DEMO_MODEL_DEFECTS.md)")
+    parser.add_argument("--no-prefetch", action="store_true",
+                        help="do not compute the next keyframe of an idle viser tab's scene in the background")
     parser.add_argument("--rerun-memory-limit", type=cli_args.percent_or_bytes, default=DEFAULT_MEMORY_LIMIT,
                         help="memory the rerun child may use for the live stream before it drops the oldest data "
                              f"(rerun's --server-memory-limit: N%% of the RAM or a size like 2GB; "
@@ -221,7 +226,8 @@ def _serve(args: argparse.Namespace) -> int:
             rerun_grpc_port=plan.ports.get("--rerun-grpc-port", DEFAULT_PORTS["--rerun-grpc-port"]),
             rerun_host=rerun_host, recordings=args.recordings, cache_bytes=args.cache_mb * 2 ** 20,
             recordings_quota_bytes=args.recordings_quota_mb * 2 ** 20, rerun_memory_limit=args.rerun_memory_limit,
-            policy=policy, max_pending=args.max_queue)
+            policy=policy, max_pending=args.max_queue, prefetch=not args.no_prefetch,
+            raw_boxes=args.raw_boxes)
         label = f"{args.dataroot} ({args.version}, {len(dataset.scenes)} scenes)"
         try:
             studio, viser_app = build_studio(model, dataset, options, random_weights,

@@ -23,6 +23,7 @@ import uvicorn
 
 from beverse.loading import load_model
 from beverse.model.beverse import BEVerse
+from beverse.postprocess.display import DisplayDedupConfig
 from app.api import create_app
 from app.dataset_view import DatasetView, SampleSource
 from app.recordings import DEFAULT_QUOTA_BYTES, RecordingStore
@@ -30,6 +31,7 @@ from app.security import AccessPolicy, install_viser_guard
 from app.worker import DEFAULT_MAX_PENDING
 from app.session import DEFAULT_CACHE_BYTES, ModelSession
 from app.studio import Studio, ViewerLinks
+from viewers.frame_builder import FrameOptions
 from viewers.rerun_live import DEFAULT_MEMORY_LIMIT, RerunLive
 from viewers.viser_app import StudioViser
 
@@ -69,6 +71,10 @@ class ServerOptions:
     """Who may use the servers (default: the loopback policy of ``host``)."""
     max_pending: int = DEFAULT_MAX_PENDING
     """HTTP model requests queued or running at once (past it: 503 + Retry-After)."""
+    prefetch: bool = True
+    raw_boxes: bool = False
+    """Show the official post-processing's boxes as decoded (no display de-duplication: :class:`viewers.frame_builder.FrameOptions`)."""
+    """A viser tab that is idle has the next keyframe of its scene computed in the background (:class:`app.studio.Studio`)."""
 
     def access_policy(self) -> AccessPolicy:
         return self.policy if self.policy is not None else AccessPolicy.create(self.host)
@@ -156,8 +162,9 @@ def build_studio(model: BEVerse, dataset: SampleSource, options: ServerOptions, 
     ``on_start(stop)`` is called with the stop function of everything started, as soon as it has started (the CLI
     registers them on its exit stack, so a failure later in the start-up still ends them)."""
     register = on_start or (lambda _: None)
-    session = ModelSession(model, DatasetView(dataset), options.cache_bytes, random_weights=random_weights,
-                           checkpoint=checkpoint)
+    frame_options = FrameOptions(display_dedup=DisplayDedupConfig(enabled=not options.raw_boxes))
+    session = ModelSession(model, DatasetView(dataset), options.cache_bytes, frame_options=frame_options,
+                           random_weights=random_weights, checkpoint=checkpoint)
     policy = options.access_policy()
     live = None
     links = ViewerLinks()
@@ -173,7 +180,7 @@ def build_studio(model: BEVerse, dataset: SampleSource, options: ServerOptions, 
             print(f"WARNING: {links.problems['rerun']}; continuing without it", file=sys.stderr)
             live = None
     studio = Studio(session, RecordingStore(options.recordings, quota_bytes=options.recordings_quota_bytes), live,
-                    links, dataset_label, max_pending=options.max_pending)
+                    links, dataset_label, max_pending=options.max_pending, prefetch=options.prefetch)
     register(studio.close)
     viser_app = None
     if options.viser_port is not None:

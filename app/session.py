@@ -59,17 +59,19 @@ def counter_delta(after: dict[str, Any], before: dict[str, Any]) -> dict[str, An
 class SessionCounters:
     """Work since the session started, read live: the streamed forward's (``images_encoded``,
     ``bev_frames_computed``, ``temporal_runs``, ``shared_encoder_runs``, ``decoder_runs`` per task), the
-    pipeline's (``items_loaded``, ``camera_parts_built``, ``layers_built`` per task) and ``predictions``."""
+    pipeline's (``items_loaded``, ``camera_parts_built``, ``layers_built`` per task), ``predictions`` and
+    ``prefetches`` (background frames finished: :meth:`ModelSession.prefetch`)."""
 
     def __init__(self, pipeline: FramePipeline) -> None:
         self._pipeline = pipeline
         self.predictions = 0
+        self.prefetches = 0
 
     def snapshot(self) -> dict[str, Any]:
         p = self._pipeline.counters
         return {**self._pipeline.stream.counters.snapshot(), "items_loaded": p.items_loaded,
                 "camera_parts_built": p.camera_parts_built, "layers_built": dict(p.layers_built),
-                "predictions": self.predictions}
+                "predictions": self.predictions, "prefetches": self.prefetches}
 
     def __getattr__(self, name: str) -> Any:
         snap = self.snapshot()
@@ -155,6 +157,13 @@ class ModelSession:
         frame = dataclasses.replace(frame, timings=dict(timings), counters={"work": work, "totals": totals,
                                                                               "cache": cache})
         return PredictResult(frame, timings, work, totals, cache)
+
+    def prefetch(self, token: str, request: FrameRequest = FrameRequest()) -> None:
+        """Fill the stage cache with the frame of ``token`` for ``request`` (background work: raises
+        :class:`Cancelled` at a stage boundary when preempted; what was finished stays cached)."""
+        self.data.locate(token)
+        self.pipeline.frame(token, request)
+        self.counters.prefetches += 1
 
     def depth_probe(self, token: str, camera: str, u: float, v: float) -> DepthProbe:
         """Depth distribution at network-input pixel (u, v) of ``camera`` in the present frame of ``token`` (read

@@ -8,6 +8,12 @@ Clients. Every viser tab (``viser-<id>``) and every API client (named by the ``c
 so no one sees another's experiment. The **studio default grids** (``PUT /api/grids`` without ``client``) are what
 a new viser tab and an API client that never set its own grids start from; ``PUT /api/grids?client=NAME`` sets
 only NAME's grids. Grids are checked in one place, :func:`app.grids.check_grids`.
+
+Prefetch (``prefetch=True``, what ``beverse serve`` runs). When a viser tab has drawn its frame and has nothing
+pending, it asks for the next keyframe of its scene (:meth:`Studio.prefetch`): the frame pipeline computes that
+keyframe's camera part and task layers for the tab's request as background work on the model worker, so the next
+"sample +1" (or a play step) finds them in the stage cache. Any user call preempts it at the next stage boundary
+(:meth:`app.worker.ModelWorker.background`).
 """
 from __future__ import annotations
 
@@ -48,8 +54,10 @@ MAX_API_CLIENTS = 64
 class Studio:
     def __init__(self, session: ModelSession, recordings: RecordingStore, live: RerunLive | None = None,
                  links: ViewerLinks | None = None, dataset_label: str = "",
-                 max_pending: int = DEFAULT_MAX_PENDING) -> None:
+                 max_pending: int = DEFAULT_MAX_PENDING, prefetch: bool = False) -> None:
         self.session = session
+        self.prefetch_enabled = prefetch
+        self._prefetching: tuple[tuple[str, FrameRequest], Any] | None = None  # (key, its CancelToken)
         self.worker = ModelWorker(max_pending)
         session.cancelled = job_cancelled  # stage boundaries stop work whose HTTP client went away
         self.memo = ResultMemo()
@@ -148,6 +156,17 @@ class Studio:
 
     def depth_probe(self, token: str, camera: str, u: float, v: float) -> DepthProbe:
         return self.worker.call(self.session.depth_probe, token, camera, u, v)
+
+    def prefetch(self, token: str, request: FrameRequest) -> None:
+        """Compute ``token``'s frame for ``request`` as background work (nothing if prefetch is off, the answer is
+        memoised, or the same prefetch is still queued or running)."""
+        if not self.prefetch_enabled or self.memo.peek((token, request)) is not None:
+            return
+        key = (token, request)
+        last = self._prefetching
+        if last is not None and last[0] == key and not last[1].cancelled and not last[1].finished:
+            return
+        self._prefetching = (key, self.worker.background(self.session.prefetch, token, request))
 
     def validate_grids(self, grids: dict[str, BEVGrid]) -> None:
         self.check_grids(grids)

@@ -11,6 +11,10 @@ block on ``worker.call(fn, ...)``. Calls made from the worker thread itself run 
   its client disconnects. A queued job whose token fired is skipped; a running one stops at the next stage boundary,
   where the session calls :func:`raise_if_cancelled` (it raises :class:`Cancelled`). The token travels in a context
   variable, so a recording running on its own pool and calling ``worker.call`` per keyframe is cancelled too.
+* **Background work.** :meth:`ModelWorker.background` queues low-priority work (the studio's prefetch of the next
+  keyframe) under its own :class:`CancelToken`; every foreground call (``call``, ``run``) fires the tokens of the
+  background jobs first, so a queued one is skipped and a running one stops at its next stage boundary (what it
+  finished stays in the stage cache). A user never waits for background work longer than one stage.
 * :class:`BoundedPool`: small executors with their own bound (recordings, PNG encoding), so neither can starve the
   other or asyncio's default pool.
 * :class:`ResultMemo`: finished answers by request, read from the event loop without queueing (a cached answer never
@@ -60,6 +64,8 @@ class CancelToken:
         self._event = threading.Event()
         self._callbacks: list[Callable[[], Any]] = []
         self._lock = threading.Lock()
+        self.finished = False
+        """Set by the code that ran the work (background jobs: when they end, cancelled or not)."""
 
     @property
     def cancelled(self) -> bool:
@@ -130,6 +136,9 @@ class ModelWorker:
         self.rejected = 0
         self.cancelled = 0
         self._mean_s = 0.5  # running mean of a model call (Retry-After estimate)
+        self._background: set[CancelToken] = set()
+        self.background_done = 0
+        self.background_stopped = 0
 
     def _mark(self) -> None:
         self._thread_id = threading.get_ident()
@@ -151,22 +160,57 @@ class ModelWorker:
                 self._mean_s = 0.8 * self._mean_s + 0.2 * (time.perf_counter() - t0)
         return run
 
+    def _preempt(self) -> None:
+        """Fire the tokens of the background jobs (queued: skipped; running: stops at its next stage boundary)."""
+        with self._lock:
+            tokens = list(self._background)
+        for t in tokens:
+            t.cancel()
+
+    def background(self, fn: Callable[..., Any], *args: Any) -> CancelToken:
+        """Queue ``fn(*args)`` as background work (not counted, never waited for; see the module docstring).
+        Returns its token (``cancel()`` stops it); errors are logged."""
+        token = CancelToken()
+        with self._lock:
+            self._background.add(token)
+
+        def run() -> None:
+            try:
+                _job(fn, token, args, {})()
+                with self._lock:
+                    self.background_done += 1
+            except Cancelled:
+                with self._lock:
+                    self.background_stopped += 1
+            except Exception:
+                log.exception("background work on the model worker failed")
+            finally:
+                token.finished = True
+                with self._lock:
+                    self._background.discard(token)
+        self._executor.submit(run)
+        return token
+
+    def wait_background(self, timeout: float = 60.0) -> bool:
+        """Block until no background job is queued or running (benchmarks, tests); False on timeout."""
+        t0 = time.monotonic()
+        while True:
+            with self._lock:
+                if not self._background:
+                    return True
+            if time.monotonic() - t0 > timeout:
+                return False
+            time.sleep(0.005)
+
     def call(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
-        """Run ``fn`` on the worker and wait for it (re-raises its exception); honours the caller's request token."""
+        """Run ``fn`` on the worker and wait for it (re-raises its exception); honours the caller's request token.
+        Background work yields to it (:meth:`background`)."""
         token = REQUEST_TOKEN.get()
         if self.on_worker():
             return _job(fn, token, args, kwargs)()
+        self._preempt()
         self.calls += 1
         return self._executor.submit(self._timed(_job(fn, token, args, kwargs))).result()
-
-    def post(self, fn: Callable[..., Any], *args: Any) -> None:
-        """Queue ``fn`` on the worker without waiting (not counted in the bound; errors are logged)."""
-        def run() -> None:
-            try:
-                fn(*args)
-            except Exception:
-                log.exception("background call on the model worker failed")
-        self._executor.submit(run)
 
     def retry_after(self) -> int:
         """Seconds until the queue has probably drained enough for one more call."""
@@ -175,6 +219,7 @@ class ModelWorker:
     async def run(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         """Await ``fn`` run on the worker from a coroutine; :class:`Busy` when ``max_pending`` calls wait already."""
         token = REQUEST_TOKEN.get()
+        self._preempt()
         with self._lock:
             if self.pending >= self.max_pending:
                 self.rejected += 1
@@ -211,7 +256,8 @@ class ModelWorker:
 
     def stats(self) -> dict[str, Any]:
         return {"pending": self.pending, "max_pending": self.max_pending, "rejected": self.rejected,
-                "cancelled": self.cancelled, "calls": self.calls}
+                "cancelled": self.cancelled, "calls": self.calls, "background_done": self.background_done,
+                "background_stopped": self.background_stopped}
 
     def shutdown(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
@@ -269,6 +315,11 @@ class ResultMemo:
                 self._data.move_to_end(key)
                 self.hits += 1
             return value
+
+    def peek(self, key: Hashable) -> Any | None:
+        """The answer for ``key`` or None, without counting a hit or refreshing it."""
+        with self._lock:
+            return self._data.get(key)
 
     def put(self, key: Hashable, value: Any) -> None:
         with self._lock:

@@ -15,7 +15,8 @@ from test_app_fixtures import FakeDataset, ViserWsClient, free_port, primed_mode
 def studio_viser(tmp_path_factory):
     torch.set_num_threads(2)
     root = tmp_path_factory.mktemp("viser")
-    opts = ServerOptions(port=0, viser_port=free_port(), rerun_port=None, recordings=root / "rec")
+    # prefetch off: these tests count the model work each control causes (tests/test_prefetch.py covers prefetch)
+    opts = ServerOptions(port=0, viser_port=free_port(), rerun_port=None, recordings=root / "rec", prefetch=False)
     studio, vis = build_studio(primed_model(), FakeDataset(root=root / "data"), opts, random_weights=True,
                                dataset_label="fake")
     yield studio, vis

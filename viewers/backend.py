@@ -42,6 +42,11 @@ class StudioBackend(Protocol):
 
     def depth_probe(self, token: str, camera: str, u: float, v: float) -> DepthProbe: ...
 
+    def prefetch(self, token: str, request: FrameRequest) -> None:
+        """Non-blocking hint: ``token`` is probably asked for next with ``request`` (the backend may compute it in
+        the background, or ignore the hint)."""
+        ...
+
     def validate_grids(self, grids: dict[str, BEVGrid]) -> None:
         """Raise ``ValueError`` (with the reason) if a task grid cannot be used."""
         ...

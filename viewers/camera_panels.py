@@ -27,14 +27,12 @@ def draw_boxes(image: np.ndarray, cam: CameraView, boxes: Boxes, color: tuple[in
     if not len(segs):
         return out
     if gt:
-        dashes, downer = lg.dashed_segments(segs, *lg.GT_DASH_PX, owner=owner)
-        pts = np.clip(np.round(dashes), -1e4, 1e4).astype(np.int32)
-        for (a, b), c in zip(pts, lg.gt_class_colors(boxes.labels[downer])):
-            cv2.line(out, tuple(int(v) for v in a), tuple(int(v) for v in b), tuple(int(v) for v in c), 1,
-                     cv2.LINE_AA)
-        return out
+        segs, owner = lg.dashed_segments(segs, *lg.GT_DASH_PX, owner=owner)
+        cols = lg.gt_class_colors(boxes.labels[owner])
+    else:
+        cols = class_colors(boxes.labels[owner]) if color is None else \
+            np.tile(np.asarray(color, np.uint8), (len(segs), 1))
     pts = np.clip(np.round(segs), -1e4, 1e4).astype(np.int32).reshape(-1, 2, 1, 2)  # [k, 2 ends, 1, xy]
-    cols = class_colors(boxes.labels[owner]) if color is None else np.tile(np.asarray(color, np.uint8), (len(segs), 1))
     uniq, which = np.unique(cols.reshape(-1, 3), axis=0, return_inverse=True)
     for k, c in enumerate(uniq):
         cv2.polylines(out, list(pts[which.reshape(-1) == k]), False, tuple(int(x) for x in c), 1, cv2.LINE_AA)

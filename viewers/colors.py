@@ -50,9 +50,13 @@ def class_color(label: int) -> tuple[int, int, int]:
     return (128, 128, 128)
 
 
+_CLASS_LUT = np.array([CLASS_COLORS[n] for n in CLASS_NAMES] + [(128, 128, 128)], np.uint8)  # last: unknown ids
+
+
 def class_colors(labels: np.ndarray) -> np.ndarray:
-    """``[n]`` class ids -> ``[n, 3]`` uint8."""
-    return np.array([class_color(int(l)) for l in np.asarray(labels).reshape(-1)], dtype=np.uint8).reshape(-1, 3)
+    """``[n]`` class ids -> ``[n, 3]`` uint8 (grey for ids outside the class list, as :func:`class_color`)."""
+    ids = np.asarray(labels).reshape(-1).astype(np.int64)
+    return _CLASS_LUT[np.where((ids >= 0) & (ids < len(CLASS_NAMES)), ids, len(CLASS_NAMES))]
 
 
 def instance_colors(ids: np.ndarray) -> np.ndarray:

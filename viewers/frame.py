@@ -193,13 +193,16 @@ class CameraPart:
 class TaskLayer:
     """One task's part of a frame on one grid, post-processed: what its grid sampler, decoder and post-processing
     give for (sample, task, grid, alignment, temporal switch). ``bev`` holds the task's BEV layers; ``boxes`` the
-    decoded detections (all of them: a score threshold is a display setting); ``trajectories`` the motion
-    instances' centre tracks; ``map_iou`` per-class IoU against the GT (percent) when there is GT."""
+    decoded detections (all of them: a score threshold is a display setting; with the studio's display
+    de-duplication, :class:`beverse.postprocess.display.DisplayDedupConfig`, without the duplicates it removed,
+    counted in ``duplicates_removed``); ``trajectories`` the motion instances' centre tracks; ``map_iou`` per-class
+    IoU against the GT (percent) when there is GT."""
 
     task: str
     grid: BEVGrid
     bev: dict[BevLayer, BevImage] = field(default_factory=dict)
     boxes: Boxes | None = None
+    duplicates_removed: int = 0
     trajectories: list[Trajectory] = field(default_factory=list)
     map_iou: dict[str, float] | None = None
     build_s: float = 0.0

@@ -24,6 +24,7 @@ from beverse.metrics.map_iou import IntersectionOverUnion
 from beverse.model.beverse import BEVerse, StageOutputs
 from beverse.model.view_transformer import CameraGeometry
 from beverse.postprocess.detection import decode_detections
+from beverse.postprocess.display import DISPLAY_DEDUP_OFF, DisplayDedupConfig, dedupe_for_display
 from beverse.postprocess.motion import motion_postprocess
 from beverse.postprocess.semantic_map import semantic_indices
 from viewers import bev_layers
@@ -43,10 +44,13 @@ TRAJECTORY_HEIGHT = 0.5
 @dataclass(frozen=True)
 class FrameOptions:
     """How much of the lifted frustum to keep: points with a bin probability >= ``point_threshold``, at most
-    ``max_points`` (highest probabilities first)."""
+    ``max_points`` (highest probabilities first); ``display_dedup``: the studio's display-only duplicate removal
+    applied to the decoded boxes (:mod:`beverse.postprocess.display`; on by default, ``beverse serve --raw-boxes``
+    turns it off; ``beverse eval`` never uses this module)."""
 
     point_threshold: float = 0.05
     max_points: int = 40_000
+    display_dedup: DisplayDedupConfig = DisplayDedupConfig(enabled=True)
 
 
 @dataclass(frozen=True)
@@ -233,13 +237,17 @@ def part_probe(part: CameraPart, camera: str, u: float, v: float) -> DepthProbe:
                  part.cameras[ci].gt_depth)
 
 
-def task_layer(model: BEVerse, task: str, output: Any, grid: BEVGrid, item: Mapping[str, Any]) -> TaskLayer:
-    """Post-process one task's decoder output on ``grid`` into its layer (``item``: GT of the map task)."""
+def task_layer(model: BEVerse, task: str, output: Any, grid: BEVGrid, item: Mapping[str, Any],
+               dedup: DisplayDedupConfig = DISPLAY_DEDUP_OFF) -> TaskLayer:
+    """Post-process one task's decoder output on ``grid`` into its layer (``item``: GT of the map task; ``dedup``:
+    the display de-duplication of the decoded boxes, off by default)."""
     t0 = time.perf_counter()
     cfg = model.cfg
     layer = TaskLayer(task=task, grid=grid)
     if task == "3dod":
-        dets = decode_detections(output, replace(cfg.head.det, grid=grid))[0]
+        decoded = decode_detections(output, replace(cfg.head.det, grid=grid))[0]
+        dets = dedupe_for_display(decoded, dedup)
+        layer.duplicates_removed = int(decoded.scores.shape[0] - dets.scores.shape[0])
         layer.boxes = Boxes.from_bottom_boxes(_np(dets.boxes), _np(dets.labels), _np(dets.scores))
         heat = np.max(np.concatenate([_np(torch.sigmoid(g["heatmap"].float()))[0] for g in output]), 0)
         layer.bev[BevLayer.DET_HEATMAP] = BevImage(BevLayer.DET_HEATMAP, bev_layers.heatmap_rgb(heat)[None], grid)
@@ -298,5 +306,6 @@ def build_frame(model: BEVerse, item: Mapping[str, Any], out: StageOutputs, cont
                 options: FrameOptions = FrameOptions(), random_weights: bool = False) -> StudioFrame:
     """Everything the viewers draw for one keyframe at once (see the module docstring for the inputs)."""
     part = camera_part(model, item, out.depth, out.bev_frames, context, options, random_weights)
-    layers = {task: task_layer(model, task, output, out.grids[task], item) for task, output in out.outputs.items()}
+    layers = {task: task_layer(model, task, output, out.grids[task], item, options.display_dedup)
+              for task, output in out.outputs.items()}
     return compose_frame(part, layers, out.timings)

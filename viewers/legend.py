@@ -186,20 +186,19 @@ def dashed_segments(segments: np.ndarray, dash: float, gap: float, owner: np.nda
     if segs.ndim != 3 or segs.shape[1] != 2:
         raise ValueError(f"segments must be [k, 2, D], got {segs.shape}")
     own = np.arange(len(segs)) if owner is None else np.asarray(owner)
-    out, out_owner = [], []
     period = dash + gap
-    for i, (a, b) in enumerate(segs):
-        length = float(np.linalg.norm(b - a))
-        if length <= 0:
-            continue
-        direction = (b - a) / length
-        for s in np.arange(0.0, length, period):
-            e = min(s + dash, length)
-            out.append([a + direction * s, a + direction * e])
-            out_owner.append(own[i])
-    if not out:
-        return np.zeros((0, 2, segs.shape[-1] if segs.ndim == 3 else 2), np.float32), np.zeros(0, np.int64)
-    return np.asarray(out, np.float32), np.asarray(out_owner, np.int64)
+    a, d = segs[:, 0], segs[:, 1] - segs[:, 0]
+    length = np.linalg.norm(d, axis=-1)
+    n = np.where(length > 0, np.ceil(length / period), 0).astype(np.int64)  # dashes per segment
+    if not n.sum():
+        return np.zeros((0, 2, segs.shape[-1]), np.float32), np.zeros(0, np.int64)
+    seg = np.repeat(np.arange(len(segs)), n)
+    first = np.cumsum(n) - n
+    start = (np.arange(len(seg)) - first[seg]) * period  # [m] distance of each dash's start along its segment
+    end = np.minimum(start + dash, length[seg])
+    unit = d[seg] / length[seg, None]
+    out = np.stack([a[seg] + unit * start[:, None], a[seg] + unit * end[:, None]], 1)
+    return out.astype(np.float32), own[seg].astype(np.int64)
 
 
 def gt_depth_rgb(gt_depth: np.ndarray, max_depth: float = MAX_DEPTH) -> np.ndarray:

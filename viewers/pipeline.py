@@ -235,7 +235,7 @@ class FramePipeline:
         output = self.stream.head(token, present, task, grid, align, temporal, timings, cache_outputs=False)
         self.boundary(f"{task} post-processing")
         job = self._timed(task_layer, timings, "postprocess")
-        return self._submit(job, self.model, task, output, grid, item), job
+        return self._submit(job, self.model, task, output, grid, item, self.options.display_dedup), job
 
     def _finish_layer(self, token: str, task: str, grid: BEVGrid, align: bool, temporal: bool,
                       started: TaskLayer | tuple[Future, Callable], timings: dict[str, float] | None) -> TaskLayer:

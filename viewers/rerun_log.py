@@ -312,7 +312,8 @@ def log_camera_part(rec: rr.RecordingStream, part: CameraPart) -> None:
         rec.log(f"{ent}/probe", rr.Points2D([[u, v]], colors=EGO_COLOR, radii=3.0))
         rec.log(depth_entity(cam.name, "expected"), _depth_image(_full_size(cam.expected_depth, h, w), MAX_DEPTH))
         rec.log(depth_entity(cam.name, "entropy"),
-                rr.Image(colormap(_full_size(cam.entropy, h, w), 0.0, MAX_ENTROPY)))
+                rr.Image(cv2.resize(colormap(cam.entropy, 0.0, MAX_ENTROPY), (w, h),  # = colormap of _full_size
+                                    interpolation=cv2.INTER_NEAREST)))
         cells = camera_depth_error(cam)
         if cells is not None:
             rec.log(depth_entity(cam.name, "gt"), _depth_image(cam.gt_depth, MAX_DEPTH))

@@ -98,6 +98,11 @@ def grid_markdown(g: BEVGrid) -> str:
             f"cell **{g.xbound[2]:.2f} m** → {nx} × {ny} cells")
 
 
+def _duplicates(f: StudioFrame) -> str:
+    det = f.layers.get("3dod") if f.layers else None
+    return "off" if det is None else str(det.duplicates_removed)
+
+
 def stats_markdown(f: StudioFrame, score_threshold: float) -> str:
     """The frame's statistics as markdown tables (what is shown, map IoU per class, work and stage timings)."""
     work = f.counters.get("work", {}) if isinstance(f.counters, dict) else {}
@@ -110,6 +115,7 @@ def stats_markdown(f: StudioFrame, score_threshold: float) -> str:
     lines += ["| | |", "|---|---|",
               f"| scene | {f.scene_name} |", f"| keyframe | {f.index_in_scene} |",
               f"| predicted boxes shown | {shown} (score ≥ {score_threshold:.2f}) |", f"| GT boxes | {gt} |",
+              f"| duplicates merged (display only) | {_duplicates(f)} |",
               f"| images encoded (this update) | {work.get('images_encoded', 0)} |",
               f"| decoder runs (this update) | {', '.join(f'{t} {n}' for t, n in runs.items()) or 'none'} |"]
     if f.map_iou:
@@ -360,7 +366,7 @@ class ClientView:
         c.worst_scan.on_click(lambda _: threading.Thread(target=self._scan_in_background, daemon=True,
                                                          name=f"worst-frames-{self.client.client_id}").start())
         c.worst_sort.on_update(lambda _: self._show_worst())
-        self.client.scene.on_pointer_event("click")(self._on_click)
+        self.client.scene.on_click()(self._on_click)  # scene clicks without modifiers (SceneClickEvent)
         self.apply_preset(INITIAL_PRESET)
 
     def apply_preset(self, preset: CameraPreset) -> None:
@@ -561,7 +567,20 @@ class ClientView:
                     scene = self._scene()
                     self.c.sample.value = (int(self.c.sample.value) + 1) % len(scene.sample_tokens)
                     continue
+            self._prefetch_next()
             self._idle.set()
+
+    def _prefetch_next(self) -> None:
+        """Nothing pending: hint the backend at the keyframe this tab probably shows next (the next one of its
+        scene, as "sample +1" and play step), with this tab's grids and switches."""
+        if self._stop or self.frame is None:
+            return
+        tokens = self._scene().sample_tokens
+        if len(tokens) > 1:
+            try:
+                self.backend.prefetch(tokens[(int(self.c.sample.value) + 1) % len(tokens)], self.current_request())
+            except Exception:  # a hint: never disturbs the tab
+                log.exception("prefetch hint failed")
 
     def _refresh(self, predict: bool, probe: bool, redraw: bool) -> None:
         token = self.current_token()
