@@ -299,3 +299,28 @@ def test_live_per_client_recordings_carry_the_views(frames, tmp_path):
         assert len(_values(rows[f"/metrics/depth/rmse/{cam}"], "Scalars:scalars")) == 2
     worst = _values(rows["/scene/worst_frames"], "TextDocument:text")[-1]
     assert "(2 keyframes)" in worst[0]
+
+
+def test_camera_calibration_is_static_once_and_images_per_keyframe(rrd, frames):
+    from viewers.rerun_log import camera_entity
+
+    rows = _rows(rrd)
+    ent = "/" + camera_entity("CAM_FRONT").lstrip("/")
+    pin = [rb for rb in rows[ent] if "Pinhole:image_from_camera" in rb.schema.names]
+    assert len(_values(pin, "Pinhole:image_from_camera")) == 1, "logged once for the scene"
+    assert all("sample" not in rb.schema.names for rb in pin), "static: holds at every keyframe"
+    np.testing.assert_allclose(np.asarray(_values(pin, "Pinhole:image_from_camera")[0][0], np.float64),
+                               next(c for c in frames[0].cameras if c.name == "CAM_FRONT").intrinsic.T.ravel(),
+                               rtol=1e-6)  # column-major 3x3
+    assert len(_values(rows[ent], "EncodedImage:blob")) == 2, "one JPEG per keyframe"
+    probe = rows[f"{ent}/probe"]
+    assert len(_values(probe, "Points2D:positions")) == 1 and all("sample" not in rb.schema.names for rb in probe)
+
+
+def test_a_recording_holds_one_scene(frames, tmp_path):
+    import dataclasses
+
+    other = dataclasses.replace(frames[1], scene_name="another scene")
+    with pytest.raises(ValueError, match="one scene"):
+        write_recording([frames[0], other], tmp_path / "two.rrd")
+    assert not list(tmp_path.iterdir()), "nothing left behind"

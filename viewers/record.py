@@ -47,9 +47,13 @@ def write_recording(frames: Iterable[StudioFrame], path: str | os.PathLike, scor
     memory = rec.memory_recording()
     try:
         log_static(rec)
-        metrics = SceneMetrics()
+        metrics, fixed, scene = SceneMetrics(), {}, None
         for frame in frames:
-            log_frame(rec, frame, score_threshold, metrics)
+            if scene is not None and frame.scene_name != scene:
+                raise ValueError(f"a recording holds one scene: {frame.sample_token} is of {frame.scene_name}, the "
+                                 f"recording of {scene} (write one recording per scene)")
+            scene = frame.scene_name
+            log_frame(rec, frame, score_threshold, metrics, fixed)  # calibration static: one scene per file
             count += 1
             if on_frame is not None:
                 on_frame(frame)

@@ -295,9 +295,23 @@ def probe_pixel(part: CameraPart) -> tuple[float, float]:
     return (w - 1) / 2.0, (h - 1) / 2.0
 
 
-def log_camera_part(rec: rr.RecordingStream, part: CameraPart) -> None:
-    """The per-sample part at the current time: cameras (pose, pinhole, JPEG, probe pixel), the depth-debugging
-    images and each camera's probe distribution, lifted points, GT boxes and the BEV feature norm."""
+def _log_fixed(rec: rr.RecordingStream, fixed: dict[str, bytes] | None, entity: str, key: bytes,
+               *archetypes: Any) -> None:
+    """What stays the same over a scene (a camera's calibration, the probe pixel): logged ``static`` once per
+    recording, again only if it changes (``fixed`` remembers what each entity got; a static value holds at every
+    time, so scrubbing back to a keyframe before the first one logged still shows it); logged at the current time
+    when ``fixed`` is None."""
+    if fixed is None:
+        rec.log(entity, *archetypes)
+    elif fixed.get(entity) != key:
+        rec.log(entity, *archetypes, static=True)
+        fixed[entity] = key
+
+
+def log_camera_part(rec: rr.RecordingStream, part: CameraPart, fixed: dict[str, bytes] | None = None) -> None:
+    """The per-sample part at the current time: cameras (pose and pinhole, static per recording when ``fixed``
+    is given: :func:`_log_fixed`; JPEG; probe pixel), the depth-debugging images and each camera's probe
+    distribution, lifted points, GT boxes and the BEV feature norm."""
     from viewers.frame_builder import part_probe
 
     u, v = probe_pixel(part)
@@ -305,11 +319,14 @@ def log_camera_part(rec: rr.RecordingStream, part: CameraPart) -> None:
         ent = camera_entity(cam.name)
         h, w = cam.image.shape[:2]
         rot, tran = cam.cam_to_ego[:3, :3], cam.cam_to_ego[:3, 3]
-        rec.log(ent, rr.Transform3D(translation=tran, mat3x3=rot))
-        rec.log(ent, rr.Pinhole(image_from_camera=cam.intrinsic, width=w, height=h,
-                                camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=1.5))
+        calib = np.concatenate([np.asarray(cam.cam_to_ego, np.float64).ravel(),
+                                np.asarray(cam.intrinsic, np.float64).ravel(), [w, h]]).tobytes()
+        _log_fixed(rec, fixed, ent, calib, rr.Transform3D(translation=tran, mat3x3=rot),
+                   rr.Pinhole(image_from_camera=cam.intrinsic, width=w, height=h, camera_xyz=rr.ViewCoordinates.RDF,
+                              image_plane_distance=1.5))
         rec.log(ent, rr.EncodedImage(contents=_jpeg(cam.image), media_type="image/jpeg"))
-        rec.log(f"{ent}/probe", rr.Points2D([[u, v]], colors=EGO_COLOR, radii=3.0))
+        _log_fixed(rec, fixed, f"{ent}/probe", np.asarray([u, v], np.float64).tobytes(),
+                   rr.Points2D([[u, v]], colors=EGO_COLOR, radii=3.0))
         rec.log(depth_entity(cam.name, "expected"), _depth_image(_full_size(cam.expected_depth, h, w), MAX_DEPTH))
         rec.log(depth_entity(cam.name, "entropy"),
                 rr.Image(cv2.resize(colormap(cam.entropy, 0.0, MAX_ENTROPY), (w, h),  # = colormap of _full_size
@@ -373,12 +390,17 @@ def class_ids_from_rgb(rgb: np.ndarray, swatches) -> np.ndarray:
     pixels of no swatch colour get 0."""
     img = np.asarray(rgb, np.uint8)
     key = (img[..., 0].astype(np.int64) << 16) | (img[..., 1].astype(np.int64) << 8) | img[..., 2]
-    out = np.zeros(img.shape[:2], np.uint8)
+    ids: dict[int, int] = {}
     for s in reversed(list(swatches)):  # the first swatch of a colour wins
         if s.class_id is not None:
             c = s.color
-            out[key == ((c[0] << 16) | (c[1] << 8) | c[2])] = s.class_id
-    return out
+            ids[(int(c[0]) << 16) | (int(c[1]) << 8) | int(c[2])] = int(s.class_id)
+    if not ids:
+        return np.zeros(img.shape[:2], np.uint8)
+    colours = np.fromiter(sorted(ids), np.int64)
+    values = np.array([ids[k] for k in colours.tolist()], np.uint8)
+    pos = np.minimum(np.searchsorted(colours, key), len(colours) - 1)
+    return np.where(colours[pos] == key, values[pos], 0).astype(np.uint8)
 
 
 def _instance_swatches(ids) -> list:
@@ -557,14 +579,14 @@ def log_timings(rec: rr.RecordingStream, timings: dict[str, float]) -> None:
 
 
 def log_frame(rec: rr.RecordingStream, frame: StudioFrame, score_threshold: float = 0.3,
-              metrics: SceneMetrics | None = None) -> None:
+              metrics: SceneMetrics | None = None, fixed: dict[str, bytes] | None = None) -> None:
     """Log one whole keyframe at its ``sample`` index (the motion layers along the horizon timeline): the camera
     part, every task layer, the boxes above ``score_threshold``, the metrics (into ``metrics`` when given: the
     scene's keyframes so far; else a scene of this keyframe), the timings."""
     set_frame_time(rec, frame)
     if frame.part is None:
         raise ValueError("log_frame needs a frame of the frame pipeline (viewers.frame_builder.compose_frame)")
-    log_camera_part(rec, frame.part)
+    log_camera_part(rec, frame.part, fixed)
     for layer in frame.layers.values():
         log_task_layer(rec, layer, frame.n_future)
     log_pred_boxes(rec, frame.pred_boxes.above(score_threshold))

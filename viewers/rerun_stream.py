@@ -90,6 +90,7 @@ class _Recording:
         self.rec = rec
         self.samples: dict[int, _Logged] = {}
         self.metrics = SceneMetrics()
+        self.fixed: dict[str, bytes] = {}  # what was logged static (camera calibration, probe pixel)
         rec.send_recording_name(f"{client} · {scene}")
         log_static(rec)
 
@@ -209,7 +210,7 @@ class RerunPublisher:
         set_sample_time(rec, frame.index_in_scene)
         changed = False
         if part is not None and logged.part is not part:
-            log_camera_part(rec, part)
+            log_camera_part(rec, part, r.fixed)
             logged.part, logged.boxes = part, None
             self.stats.parts += 1
             changed = True
