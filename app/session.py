@@ -158,12 +158,13 @@ class ModelSession:
                                                                               "cache": cache})
         return PredictResult(frame, timings, work, totals, cache)
 
-    def prefetch(self, token: str, request: FrameRequest = FrameRequest()) -> None:
-        """Fill the stage cache with the frame of ``token`` for ``request`` (background work: raises
+    def prefetch(self, token: str, request: FrameRequest = FrameRequest()) -> StudioFrame:
+        """Fill the stage cache with the frame of ``token`` for ``request`` and return it (background work: raises
         :class:`Cancelled` at a stage boundary when preempted; what was finished stays cached)."""
         self.data.locate(token)
-        self.pipeline.frame(token, request)
+        frame = self.pipeline.frame(token, request)
         self.counters.prefetches += 1
+        return frame
 
     def depth_probe(self, token: str, camera: str, u: float, v: float) -> DepthProbe:
         """Depth distribution at network-input pixel (u, v) of ``camera`` in the present frame of ``token`` (read

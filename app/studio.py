@@ -12,8 +12,9 @@ only NAME's grids. Grids are checked in one place, :func:`app.grids.check_grids`
 Prefetch (``prefetch=True``, what ``beverse serve`` runs). When a viser tab has drawn its frame and has nothing
 pending, it asks for the next keyframe of its scene (:meth:`Studio.prefetch`): the frame pipeline computes that
 keyframe's camera part and task layers for the tab's request as background work on the model worker, so the next
-"sample +1" (or a play step) finds them in the stage cache. Any user call preempts it at the next stage boundary
-(:meth:`app.worker.ModelWorker.background`).
+"sample +1" (or a play step) finds them in the stage cache; then the rerun publisher builds that keyframe's
+archetypes ahead (:meth:`viewers.rerun_stream.RerunPublisher.prepare`). Any user call preempts the model work at its
+next stage boundary (:meth:`app.worker.ModelWorker.background`).
 """
 from __future__ import annotations
 
@@ -166,7 +167,12 @@ class Studio:
         last = self._prefetching
         if last is not None and last[0] == key and not last[1].cancelled and not last[1].finished:
             return
-        self._prefetching = (key, self.worker.background(self.session.prefetch, token, request))
+        self._prefetching = (key, self.worker.background(self._prefetch, token, request))
+
+    def _prefetch(self, token: str, request: FrameRequest) -> None:
+        frame = self.session.prefetch(token, request)
+        if self.publisher is not None:  # its rerun archetypes built ahead too, on the publisher thread
+            self.publisher.prepare(frame)
 
     def validate_grids(self, grids: dict[str, BEVGrid]) -> None:
         self.check_grids(grids)

@@ -257,7 +257,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         probes.append(("probe camera", lambda: setattr(c.probe_camera, "value", "CAM_FRONT")))
         def look_at_frame() -> None:  # the user looks until the prefetch of the next keyframe is done
             t = time.perf_counter()
-            if not studio.worker.wait_background(600):
+            if not studio.worker.wait_background(600) or not publisher.wait_prepared(600):
                 raise TimeoutError("the prefetch did not finish")
             dwell.append(time.perf_counter() - t)
 
@@ -273,7 +273,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             if quick:
                 break
         studio.prefetch_enabled = False  # cold steps: the next keyframes with nothing computed ahead
-        if not studio.worker.wait_background(600):
+        if not studio.worker.wait_background(600) or not publisher.wait_prepared(600):
             raise TimeoutError("the prefetch did not finish")
         for k in range(1 if quick else 3):
             target = int(c.sample.value) + (2 if k == 0 else 1)  # +2 first: the prefetch may have done +1

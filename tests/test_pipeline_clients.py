@@ -145,6 +145,44 @@ def test_publisher_logs_only_what_changed(model):
         pub.close()
 
 
+def _content(memory) -> dict[str, list]:
+    """Entity -> its logged columns (timelines and components, not the log time) of a memory recording."""
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "r.rrd"
+        path.write_bytes(memory.drain_as_bytes())
+        out: dict[str, list] = {}
+        for ch in RrdReader(str(path)).store().stream():
+            rb = ch.to_record_batch()
+            cols = {n: rb.column(n).to_pylist() for n in rb.schema.names if n not in ("log_time", "rerun.controls.RowId")}
+            out.setdefault(ch.entity_path, []).append(cols)
+    return {k: sorted(v, key=repr) for k, v in out.items() if k != "/__properties"}  # its start time differs
+
+
+def test_prepared_pieces_log_exactly_what_logging_them_directly_logs(model):
+    pipe = FramePipeline(model, DatasetView(FakeDataset()))
+    frame = pipe.frame("sample-0-1")
+    store_a, store_b = {}, {}
+    ahead, direct = RerunPublisher(memory_recordings(store_a)), RerunPublisher(memory_recordings(store_b))
+    try:
+        ahead.prepare(frame)
+        assert ahead.wait_prepared(120)
+        assert ahead.stats.prepared == 1 + len(frame.layers) and ahead.recordings() == [], "nothing logged yet"
+        for pub in (ahead, direct):
+            pub.publish("t", frame, 0.3)
+            assert pub.wait_idle(120) and pub.errors == []
+        assert ahead.stats.prepared_hits == 1 + len(frame.layers) and direct.stats.prepared_hits == 0
+        a, b = _content(store_a[("t", frame.scene_name)]), _content(store_b[("t", frame.scene_name)])
+        assert a.keys() == b.keys() and len(a) > 20
+        assert a == b
+    finally:
+        ahead.close()
+        direct.close()
+        pipe.close()
+
+
 def test_pipeline_recomputes_only_the_task_that_changed(model):
     ds = FakeDataset()
     pipe = FramePipeline(model, DatasetView(ds))

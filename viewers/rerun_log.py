@@ -295,13 +295,46 @@ def probe_pixel(part: CameraPart) -> tuple[float, float]:
     return (w - 1) / 2.0, (h - 1) / 2.0
 
 
-def _log_fixed(rec: rr.RecordingStream, fixed: dict[str, bytes] | None, entity: str, key: bytes,
+class PreparedLog:
+    """Log calls recorded, their archetypes built, to be replayed into any recording later (:meth:`replay`).
+
+    Building the archetypes (converting the arrays into rerun's arrow components) is most of the cost of logging a
+    camera part or a task layer (measured: ~80 of ~95 ms for a nano camera part); the studio's rerun publisher
+    prepares the pieces of a prefetched keyframe ahead (:meth:`viewers.rerun_stream.RerunPublisher.prepare`), so the
+    step itself only replays them. The ``log_*`` functions of this module accept it in place of a recording."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+
+    def log(self, entity: str, *archetypes: Any, static: bool = False) -> None:
+        self.calls.append(("log", entity, archetypes, static))
+
+    def set_time(self, timeline: str, **when: Any) -> None:
+        self.calls.append(("time", timeline, when))
+
+    def fixed(self, entity: str, key: bytes, archetypes: tuple) -> None:
+        self.calls.append(("fixed", entity, key, archetypes))
+
+    def replay(self, rec: rr.RecordingStream, fixed: dict[str, bytes] | None = None) -> None:
+        """Log every recorded call into ``rec`` in order (the static ones through :func:`_log_fixed`)."""
+        for call in self.calls:
+            if call[0] == "log":
+                rec.log(call[1], *call[2], static=call[3])
+            elif call[0] == "time":
+                rec.set_time(call[1], **call[2])
+            else:
+                _log_fixed(rec, fixed, call[1], call[2], *call[3])
+
+
+def _log_fixed(rec: rr.RecordingStream | PreparedLog, fixed: dict[str, bytes] | None, entity: str, key: bytes,
                *archetypes: Any) -> None:
     """What stays the same over a scene (a camera's calibration, the probe pixel): logged ``static`` once per
     recording, again only if it changes (``fixed`` remembers what each entity got; a static value holds at every
     time, so scrubbing back to a keyframe before the first one logged still shows it); logged at the current time
-    when ``fixed`` is None."""
-    if fixed is None:
+    when ``fixed`` is None. A :class:`PreparedLog` records the call (the decision is made when it is replayed)."""
+    if isinstance(rec, PreparedLog):
+        rec.fixed(entity, key, archetypes)
+    elif fixed is None:
         rec.log(entity, *archetypes)
     elif fixed.get(entity) != key:
         rec.log(entity, *archetypes, static=True)

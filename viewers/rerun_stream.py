@@ -12,6 +12,12 @@ it holds; publishing a frame logs the camera part only for a new sample, a task 
 changed; when any of those was logged, the frame's metrics (per-camera depth error, detection matches) and the
 scene's worst-frames list over the keyframes this recording holds (:class:`viewers.rerun_log.SceneMetrics`).
 Publishing is coalesced per client: while the thread is busy, only the newest frame of a client waits.
+
+Preparation. Building the archetypes of a camera part or a task layer is most of the cost of logging it, and it
+does not depend on the recording: :meth:`RerunPublisher.prepare` (the studio calls it when it has prefetched a
+keyframe) has the publisher thread build them ahead, when nothing is waiting to be published, into
+:class:`viewers.rerun_log.PreparedLog` objects kept for the last few pieces; publishing a piece replays its prepared
+log (or prepares it then, the same code path).
 """
 from __future__ import annotations
 
@@ -26,12 +32,14 @@ import rerun as rr
 
 from viewers.frame import StudioFrame
 from viewers.record import APPLICATION_ID
-from viewers.rerun_log import (SceneMetrics, blueprint, log_camera_part, log_pred_boxes, log_scene_metrics,
-                               log_static, log_task_layer, log_timings, set_sample_time)
+from viewers.rerun_log import (PreparedLog, SceneMetrics, blueprint, log_camera_part, log_pred_boxes,
+                               log_scene_metrics, log_static, log_task_layer, log_timings, set_sample_time)
 
 log = logging.getLogger("beverse.rerun")
 MAX_RECORDINGS = 32
 """Open recordings kept (least recently used closed first); each holds one client's view of one scene."""
+MAX_PREPARED = 12
+"""Prepared pieces kept (camera parts and task layers; three keyframes' worth)."""
 
 OpenRecording = Callable[[str, str], rr.RecordingStream]
 
@@ -83,6 +91,10 @@ class PublishStats:
     layers: int = 0
     boxes: int = 0
     recordings_opened: int = 0
+    prepared: int = 0
+    """Pieces prepared ahead (:meth:`RerunPublisher.prepare`)."""
+    prepared_hits: int = 0
+    """Pieces logged from a prepared log (built ahead, or for another client's recording)."""
 
 
 class _Recording:
@@ -104,6 +116,8 @@ class RerunPublisher:
         self._recs: OrderedDict[tuple[str, str], _Recording] = OrderedDict()
         self._pending: OrderedDict[str, tuple[StudioFrame, float]] = OrderedDict()
         self._forget: set[str] = set()
+        self._to_prepare: OrderedDict[int, tuple[Any, Callable[[PreparedLog], None]]] = OrderedDict()
+        self._prepared: OrderedDict[int, tuple[Any, PreparedLog]] = OrderedDict()
         self._cv = threading.Condition()
         self._busy = False
         self._stop = False
@@ -123,6 +137,52 @@ class RerunPublisher:
             self._pending.pop(client, None)
             self._pending[client] = (frame, float(score_threshold))
             self._cv.notify_all()
+
+    def prepare(self, frame: StudioFrame) -> None:
+        """Have the archetypes of ``frame``'s camera part and task layers built ahead (see the module docstring);
+        non-blocking, done when nothing is waiting to be published."""
+        if frame.part is None:
+            return
+        pieces: list[tuple[Any, Callable[[PreparedLog], None]]] = [
+            (frame.part, lambda p, part=frame.part: log_camera_part(p, part))]
+        pieces += [(layer, lambda p, layer=layer: log_task_layer(p, layer, frame.n_future))
+                   for layer in frame.layers.values()]
+        with self._cv:
+            if self._stop:
+                return
+            for obj, build in pieces:
+                if id(obj) not in self._prepared:
+                    self._to_prepare[id(obj)] = (obj, build)
+            while len(self._to_prepare) > MAX_PREPARED:
+                self._to_prepare.popitem(last=False)
+            self._cv.notify_all()
+
+    def wait_prepared(self, timeout: float = 60.0) -> bool:
+        """Until nothing is waiting to be prepared or published; False on timeout (benchmarks, tests)."""
+        t0 = time.monotonic()
+        with self._cv:
+            while self._to_prepare or self._pending or self._busy or self._forget:
+                left = timeout - (time.monotonic() - t0)
+                if left <= 0:
+                    return False
+                self._cv.wait(left)
+        return True
+
+    def _prepared_log(self, obj: Any, build: Callable[[PreparedLog], None]) -> PreparedLog:
+        """The prepared log of ``obj`` (a camera part or task layer), built now if it was not prepared ahead."""
+        with self._cv:
+            hit = self._prepared.get(id(obj))
+            self._to_prepare.pop(id(obj), None)
+        if hit is not None and hit[0] is obj:
+            self.stats.prepared_hits += 1
+            return hit[1]
+        prepared = PreparedLog()
+        build(prepared)
+        with self._cv:
+            self._prepared[id(obj)] = (obj, prepared)  # holds obj: its id is not reused while kept
+            while len(self._prepared) > MAX_PREPARED:
+                self._prepared.popitem(last=False)
+        return prepared
 
     def forget(self, client: str) -> None:
         """Close every recording of ``client`` (on the publisher thread)."""
@@ -159,12 +219,14 @@ class RerunPublisher:
     def _loop(self) -> None:
         while True:
             with self._cv:
-                while not (self._pending or self._forget or self._stop):
+                while not (self._pending or self._forget or self._to_prepare or self._stop):
                     self._cv.wait()
                 if self._stop:
                     return
                 forget, self._forget = self._forget, set()
                 job = self._pending.popitem(last=False) if self._pending else None
+                piece = self._to_prepare.popitem(last=False)[1] if job is None and not forget and \
+                    self._to_prepare else None  # preparing only when nothing else waits, one piece at a time
                 self._busy = True
             try:
                 for client in forget:
@@ -173,6 +235,9 @@ class RerunPublisher:
                 if job is not None:
                     client, (frame, threshold) = job
                     self._log(client, frame, threshold)
+                if piece is not None:
+                    self._prepared_log(*piece)
+                    self.stats.prepared += 1
             except Exception as exc:  # a broken viewer connection must not stop the other clients' streams
                 log.exception("rerun publish failed")
                 self.errors.append(f"{type(exc).__name__}: {exc}")
@@ -210,14 +275,14 @@ class RerunPublisher:
         set_sample_time(rec, frame.index_in_scene)
         changed = False
         if part is not None and logged.part is not part:
-            log_camera_part(rec, part, r.fixed)
+            self._prepared_log(part, lambda p: log_camera_part(p, part)).replay(rec, r.fixed)
             logged.part, logged.boxes = part, None
             self.stats.parts += 1
             changed = True
         for task, layer in frame.layers.items():
             if logged.layers.get(task) is not layer:
                 set_sample_time(rec, frame.index_in_scene)
-                log_task_layer(rec, layer, frame.n_future)
+                self._prepared_log(layer, lambda p, layer=layer: log_task_layer(p, layer, frame.n_future)).replay(rec)
                 logged.layers[task] = layer
                 self.stats.layers += 1
                 changed = True
