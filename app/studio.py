@@ -158,21 +158,25 @@ class Studio:
     def depth_probe(self, token: str, camera: str, u: float, v: float) -> DepthProbe:
         return self.worker.call(self.session.depth_probe, token, camera, u, v)
 
-    def prefetch(self, token: str, request: FrameRequest) -> None:
-        """Compute ``token``'s frame for ``request`` as background work (nothing if prefetch is off, the answer is
-        memoised, or the same prefetch is still queued or running)."""
+    def prefetch(self, token: str, request: FrameRequest,
+                 on_ready: Callable[[StudioFrame], None] | None = None) -> None:
+        """Compute ``token``'s frame for ``request`` as background work, then hand it to ``on_ready`` (the tab draws
+        its pictures ahead) and to the rerun publisher (archetypes built ahead). Nothing if prefetch is off, the
+        answer is memoised, or the same prefetch is still queued or running."""
         if not self.prefetch_enabled or self.memo.peek((token, request)) is not None:
             return
         key = (token, request)
         last = self._prefetching
         if last is not None and last[0] == key and not last[1].cancelled and not last[1].finished:
             return
-        self._prefetching = (key, self.worker.background(self._prefetch, token, request))
+        self._prefetching = (key, self.worker.background(self._prefetch, token, request, on_ready))
 
-    def _prefetch(self, token: str, request: FrameRequest) -> None:
+    def _prefetch(self, token: str, request: FrameRequest, on_ready: Callable[[StudioFrame], None] | None) -> None:
         frame = self.session.prefetch(token, request)
         if self.publisher is not None:  # its rerun archetypes built ahead too, on the publisher thread
             self.publisher.prepare(frame)
+        if on_ready is not None:
+            on_ready(frame)
 
     def validate_grids(self, grids: dict[str, BEVGrid]) -> None:
         self.check_grids(grids)

@@ -12,8 +12,8 @@ toggles (a BEV layer, the map mode, GT boxes, the future timestep) and depth-pro
 the value going in to the last viser message for it flushed and the tab's rerun recording logged and flushed.
 
 Sample steps. The studio runs as ``beverse serve`` does, with prefetch on: an idle tab has the next keyframe of
-its scene computed in the background. Before each "sample +1" the user is taken to have looked at the frame until
-that background work ended (the dwell, reported as ``prefetch_dwell_ms``: what a user must look at a keyframe for the
+its scene computed in the background (then its rerun archetypes and the tab's pictures drawn ahead). Before each
+"sample +1" the user is taken to have looked at the frame until that background work ended (the dwell, reported as ``prefetch_dwell_ms``: what a user must look at a keyframe for the
 next one to be ready); ``sample_step_ms`` is then what the step costs (drawing the prefetched keyframe in both
 viewers). ``sample_step_cold_ms`` is the next keyframe with prefetch off (stepped after the round: its 6 new
 images, the temporal model, the decoders, the post-processing and the drawing).
@@ -257,7 +257,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         probes.append(("probe camera", lambda: setattr(c.probe_camera, "value", "CAM_FRONT")))
         def look_at_frame() -> None:  # the user looks until the prefetch of the next keyframe is done
             t = time.perf_counter()
-            if not studio.worker.wait_background(600) or not publisher.wait_prepared(600):
+            if not studio.worker.wait_background(600) or not publisher.wait_prepared(600) or \
+                    not view.wait_idle(600):
                 raise TimeoutError("the prefetch did not finish")
             dwell.append(time.perf_counter() - t)
 

@@ -95,10 +95,13 @@ def test_an_idle_tab_has_its_next_keyframe_computed_before_it_asks(prefetching):
         nxt = scene.sample_tokens[1]
         totals = studio.session.counters.snapshot()
         assert totals["prefetches"] == 1 and totals["camera_parts_built"] == 2, totals
-        # "sample +1": no image encoded, no decoder run, no camera part built: it was all prefetched
-        n = view.refreshes
+        # "sample +1": no image encoded, no decoder run, no camera part built: it was all prefetched, and the
+        # six camera panels were drawn ahead by the tab
+        assert view.wait_idle(300)
+        n, hits = view.refreshes, view.pictures.hits
         client.set_value("sample", 1)
         assert view.wait_refresh(n, 300)
+        assert "panel/CAM_BACK" in view.last_sent and view.pictures.hits - hits >= 6
         assert view.frame.sample_token == nxt
         work = view.frame.counters["work"]
         assert work["images_encoded"] == 0 and work["camera_parts_built"] == 0, work

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Callable, Protocol
 
 from beverse.config import BEVGrid
 from viewers.frame import DepthProbe, StudioFrame
@@ -42,9 +42,10 @@ class StudioBackend(Protocol):
 
     def depth_probe(self, token: str, camera: str, u: float, v: float) -> DepthProbe: ...
 
-    def prefetch(self, token: str, request: FrameRequest) -> None:
+    def prefetch(self, token: str, request: FrameRequest,
+                 on_ready: Callable[[StudioFrame], None] | None = None) -> None:
         """Non-blocking hint: ``token`` is probably asked for next with ``request`` (the backend may compute it in
-        the background, or ignore the hint)."""
+        the background, or ignore the hint); ``on_ready(frame)`` is called (on a backend thread) when it did."""
         ...
 
     def validate_grids(self, grids: dict[str, BEVGrid]) -> None:

@@ -27,7 +27,8 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from collections import OrderedDict
+from typing import Any, Callable, Hashable, TypeVar
 
 import numpy as np
 import viser
@@ -49,6 +50,7 @@ from viewers.worst_frames import (DEFAULT_TABLE_COLUMNS, FrameRow, MatchConfig, 
                                   worst_frames_markdown)
 
 log = logging.getLogger("beverse.viser")
+T = TypeVar("T")
 
 PLAY_INTERVAL_S = 1.0
 GRID_SLIDER_STEP = 0.4
@@ -188,6 +190,33 @@ def _sum_depth(frames: Any) -> dict[str, DepthErrorSums]:
     return out
 
 
+class PictureMemo:
+    """Pictures by the objects they are drawn from (identity: a camera view, a detection layer) and the display
+    settings they depend on, the last ``capacity`` kept (the objects are held, so an id is not reused while kept).
+    A tab fills it ahead for a prefetched keyframe (:meth:`ClientView.prepare`), so the step only sends."""
+
+    def __init__(self, capacity: int = 64) -> None:
+        self.capacity = capacity
+        self._data: OrderedDict[tuple, tuple[tuple, Any]] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = 0
+
+    def get(self, objs: tuple, settings: Hashable, make: Callable[[], T]) -> T:
+        key = (tuple(id(o) for o in objs), settings)
+        with self._lock:
+            hit = self._data.get(key)
+            if hit is not None and all(a is b for a, b in zip(hit[0], objs)):
+                self._data.move_to_end(key)
+                self.hits += 1
+                return hit[1]
+        value = make()
+        with self._lock:
+            self._data[key] = (objs, value)
+            while len(self._data) > self.capacity:
+                self._data.popitem(last=False)
+        return value
+
+
 class ClientView:
     """State, GUI and scene of one connected browser tab."""
 
@@ -219,7 +248,8 @@ class ClientView:
         self._quiet = 0  # > 0 while the view itself moves the grid sliders (revert / reset), under _grid_lock
         self._probe_key: tuple | None = None
         self._panel_keys: dict[str, tuple] = {}
-        self._panel_parts: dict[str, tuple] = {}  # camera -> (CameraView, show_gt, depth strip, image with GT)
+        self.pictures = PictureMemo()  # camera panels and depth-debugging pictures (filled ahead: prepare)
+        self._to_prepare: StudioFrame | None = None
         self._stats_key: tuple | None = None
         self._published: tuple | None = None
         self.sent_at = 0.0  # perf_counter when the last update was flushed to the browser
@@ -548,27 +578,40 @@ class ClientView:
                 since, self._pending_since = self._pending_since, None
             if since is not None:
                 self.changed_at = since
-            try:
-                self._refresh(predict or self.frame is None, probe, redraw)
-                self.refreshes += 1
-            except ValueError as exc:
-                self._notify("request refused", str(exc), "red")
-            except Exception as exc:  # keep the tab alive whatever happens
-                log.exception("viser refresh failed")
-                self._notify("error", f"{type(exc).__name__}: {exc}", "red")
+            if predict or probe or redraw or self.frame is None:
+                try:
+                    self._refresh(predict or self.frame is None, probe, redraw)
+                    self.refreshes += 1
+                except ValueError as exc:
+                    self._notify("request refused", str(exc), "red")
+                except Exception as exc:  # keep the tab alive whatever happens
+                    log.exception("viser refresh failed")
+                    self._notify("error", f"{type(exc).__name__}: {exc}", "red")
+                if self._pending():
+                    self._wake.set()
+                    continue
+                self._prefetch_next()  # computed in the background while the user looks (or play waits)
+                if self.c.play.value and not self._stop:
+                    time.sleep(PLAY_INTERVAL_S)
+                    if self.c.play.value and not self._stop:
+                        scene = self._scene()
+                        self.c.sample.value = (int(self.c.sample.value) + 1) % len(scene.sample_tokens)
+                        continue
             with self._lock:
-                pending = self._need_predict or self._need_probe or self._need_redraw
-            if pending:
+                ahead, self._to_prepare = self._to_prepare, None
+            if ahead is not None:  # the prefetched keyframe is ready: draw its pictures ahead
+                try:
+                    self._prepare_now(ahead)
+                except Exception:  # drawing ahead is an optimisation: never disturbs the tab
+                    log.exception("preparing a prefetched keyframe failed")
+            if self._pending() or self._to_prepare is not None:
                 self._wake.set()
                 continue
-            if self.c.play.value and not self._stop:
-                time.sleep(PLAY_INTERVAL_S)
-                if self.c.play.value and not self._stop:
-                    scene = self._scene()
-                    self.c.sample.value = (int(self.c.sample.value) + 1) % len(scene.sample_tokens)
-                    continue
-            self._prefetch_next()
             self._idle.set()
+
+    def _pending(self) -> bool:
+        with self._lock:
+            return self._need_predict or self._need_probe or self._need_redraw
 
     def _prefetch_next(self) -> None:
         """Nothing pending: hint the backend at the keyframe this tab probably shows next (the next one of its
@@ -578,7 +621,8 @@ class ClientView:
         tokens = self._scene().sample_tokens
         if len(tokens) > 1:
             try:
-                self.backend.prefetch(tokens[(int(self.c.sample.value) + 1) % len(tokens)], self.current_request())
+                self.backend.prefetch(tokens[(int(self.c.sample.value) + 1) % len(tokens)], self.current_request(),
+                                      self.prepare)
             except Exception:  # a hint: never disturbs the tab
                 log.exception("prefetch hint failed")
 
@@ -627,28 +671,73 @@ class ClientView:
             self._image_size = (h, w)
             self.c.probe_u.max, self.c.probe_v.max = w - 1, h - 1
 
+    def _panel_uv(self, part: Any, cam_name: str) -> tuple[float, float] | None:
+        """The probe ring of ``cam_name``'s panel: the probed pixel (as the probe of ``part`` reads it) when this
+        tab probes that camera."""
+        if self.probe is None or self.probe.camera != cam_name:
+            return None
+        if part is None or (self.frame is not None and part is self.frame.part):
+            return (self.probe.u, self.probe.v)
+        p = part_probe(part, cam_name, float(self.c.probe_u.value), float(self.c.probe_v.value))
+        return (p.u, p.v)
+
+    def _panel(self, cam: Any, det: Any, pred: Callable[[], Any], gt: Any, view: ViewState,
+               uv: tuple[float, float] | None) -> np.ndarray:
+        """The camera's GUI panel (image with GT and predicted boxes and the probe ring, depth strip), memoised."""
+        def base() -> np.ndarray:
+            return draw_boxes(cam.image, cam, gt, None, gt=True) if gt is not None else cam.image
+        strip = self.pictures.get((cam,), "strip", lambda: depth_strip(cam))
+        return self.pictures.get((cam, det), ("panel", view.score_threshold, view.show_gt, uv), lambda: camera_panel(
+            cam, pred(), gt, uv, strip=strip, base=self.pictures.get((cam,), ("gt", view.show_gt), base)))
+
     def _update_panels(self, view: ViewState) -> None:
-        """Re-render a camera's GUI panel only when its image, boxes, threshold, GT toggle or probe ring changed."""
+        """Re-send a camera's GUI panel only when its image, boxes, threshold, GT toggle or probe ring changed."""
         assert self.frame is not None
         f = self.frame
-        pred = None
+        det = f.layers.get("3dod")
+        shown: list = []
+
+        def pred() -> Any:
+            if not shown:
+                shown.append(f.pred_boxes.above(view.score_threshold))
+            return shown[0]
         for cam in f.cameras:
-            uv = (self.probe.u, self.probe.v) if self.probe is not None and self.probe.camera == cam.name else None
-            key = (f.part, f.layers.get("3dod"), view.score_threshold, view.show_gt, uv)
+            uv = self._panel_uv(f.part, cam.name)
+            key = (f.part, det, view.score_threshold, view.show_gt, uv)
             old = self._panel_keys.get(cam.name)
             if old is not None and old[0] is key[0] and old[1] is key[1] and old[2:] == key[2:]:
                 continue
-            if pred is None:
-                pred = f.pred_boxes.above(view.score_threshold)
             gt = f.gt_boxes if view.show_gt else None
-            parts = self._panel_parts.get(cam.name)
-            if parts is None or parts[0] is not cam or parts[1] != view.show_gt:
-                base = draw_boxes(cam.image, cam, gt, None, gt=True) if gt is not None else cam.image
-                parts = (cam, view.show_gt, depth_strip(cam), base)
-                self._panel_parts[cam.name] = parts
-            self.c.camera_images[cam.name].image = camera_panel(cam, pred, gt, uv, strip=parts[2], base=parts[3])
+            self.c.camera_images[cam.name].image = self._panel(cam, det, pred, gt, view, uv)
             self._panel_keys[cam.name] = key
             self.last_sent.append(f"panel/{cam.name}")
+
+    def prepare(self, frame: StudioFrame) -> None:
+        """Draw ahead what a step to ``frame`` (a prefetched keyframe) will send with the current settings: the
+        camera panels and the depth-debugging pictures of the chosen camera (on this tab's thread, when idle)."""
+        with self._lock:
+            self._to_prepare = frame
+            self._idle.clear()  # wait_idle includes drawing ahead
+        self._wake.set()
+
+    def _prepare_now(self, frame: StudioFrame) -> None:
+        view = self._view_state()
+        det = frame.layers.get("3dod")
+        gt = frame.gt_boxes if view.show_gt else None
+        shown: list = []
+
+        def pred() -> Any:
+            if not shown:
+                shown.append(frame.pred_boxes.above(view.score_threshold))
+            return shown[0]
+        for cam in frame.cameras:
+            with self._lock:
+                if self._need_predict or self._need_probe or self._need_redraw or self._stop:
+                    return  # the user is doing something: that comes first
+            self._panel(cam, det, pred, gt, view, self._panel_uv(frame.part, cam.name))
+        name = str(self.c.depth_camera.value)
+        cam = next((cm for cm in frame.cameras if cm.name == name), frame.cameras[0])
+        self.pictures.get((cam,), "depth", lambda: depth_debug_panels(cam))
 
     def _update_probe_plot(self) -> None:
         p = self.probe
@@ -692,7 +781,7 @@ class ClientView:
         name = str(self.c.depth_camera.value)
         cam = next((cm for cm in frame.cameras if cm.name == name), frame.cameras[0])
         if self._depth_key is None or self._depth_key[0] is not cam:
-            panels = depth_debug_panels(cam)
+            panels = self.pictures.get((cam,), "depth", lambda: depth_debug_panels(cam))
             for key, handle in self.c.depth_images.items():
                 img = panels.get(key)
                 handle.visible = img is not None
