@@ -114,7 +114,9 @@ def test_bench_studio_quick():
     assert res["bench"] == "studio" and res["device"] == "cpu"
     for key in ("grid_change_ms", "sample_step_ms", "display_toggle_ms", "probe_ms"):
         assert res[key] > 0, key
-    assert res["grid_change_vs_sample_step"] == pytest.approx(res["grid_change_ms"] / res["sample_step_ms"])
+    assert res["sample_step_cold_ms"] > 0 and res["prefetch"] and res["prefetch_dwell_ms"] is not None
+    assert res["grid_change_vs_sample_step"] == pytest.approx(res["grid_change_ms"] / res["sample_step_cold_ms"])
+    assert res["grid_change_vs_prefetched_step"] == pytest.approx(res["grid_change_ms"] / res["sample_step_ms"])
     by_action = {a["action"]: a for a in res["actions"]}
     assert by_action["map x range"]["sent"] == ["/bev/map_pred"]  # the map layer's node, nothing else
     gt_sent = by_action["map shows gt"]["sent"]  # first shown: created once (and its legend, where there is one)
@@ -123,12 +125,15 @@ def test_bench_studio_quick():
     assert all(not a["sent"] or a["kind"] != "display_toggle" or a["sent"][0].startswith("/bev/")
                for a in res["actions"])
     work = res["work"]
-    assert work["images_encoded"] == 12, "sample 0 (its frames all the same keyframe) and sample 1: 6 images each"
-    # 2 samples x every task, + one map x-range move and one detection y-range move (quick: no motion move)
-    assert work["decoder_runs"] == {"map": 3, "3dod": 3, "motion": 2}
-    assert res["rerun"]["errors"] == [] and res["rerun"]["recordings_opened"] == 1 and res["rerun"]["parts"] == 2
-    # CPU shares: a sample step's model work ran on the model worker, its post-processing on the frame helper
-    step = res["cpu_ms_by_thread"]["sample_step"]
+    # every keyframe encodes its own 6 images once (prefetched or not): sample 0, 1 (prefetched), 2 (prefetched
+    # while the user looked at 1, maybe stopped half-way) and the cold step to 3
+    assert work["images_encoded"] == 6 * work["bev_frames_computed"] and work["bev_frames_computed"] in (3, 4)
+    assert work["prefetches"] >= 1
+    assert work["decoder_runs"]["map"] >= 4 and work["decoder_runs"]["motion"] >= 3
+    assert res["rerun"]["errors"] == [] and res["rerun"]["recordings_opened"] == 1 and res["rerun"]["parts"] == 3
+    assert res["rerun"]["prepared_hits"] >= 1, "the prefetched keyframe's rerun pieces were built ahead"
+    # CPU shares: a cold step's model work ran on the model worker, its post-processing on the frame helper
+    step = res["cpu_ms_by_thread"]["sample_step_cold"]
     assert step.get("beverse-model_0", 0) > 0 and step.get("beverse-frame_0", 0) > 0, step
     assert all(a["cpu_ms"] >= 0 for a in res["actions"]) and res["cpu_ms"]["sample_step"] > 0
 

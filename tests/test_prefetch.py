@@ -89,7 +89,7 @@ def test_an_idle_tab_has_its_next_keyframe_computed_before_it_asks(prefetching):
         while not vis.clients and time.monotonic() - t0 < 30:
             time.sleep(0.05)
         view = next(iter(vis.clients.values()))
-        assert view.wait_idle(300) and studio.worker.wait_background(300)
+        assert view.wait_idle(300) and view.wait_prefetch_hint(60) and studio.worker.wait_background(300)
         scene = view._scene()
         assert int(view.c.sample.value) == 0
         nxt = scene.sample_tokens[1]
@@ -112,7 +112,7 @@ def test_an_idle_tab_has_its_next_keyframe_computed_before_it_asks(prefetching):
         np.testing.assert_allclose(view.frame.pred_boxes.centers, ref.pred_boxes.centers, atol=1e-5)
         np.testing.assert_allclose(view.frame.part.depth, ref.part.depth, atol=1e-5)
         fresh.close()
-        assert studio.worker.wait_background(300)
+        assert view.wait_prefetch_hint(60) and studio.worker.wait_background(300)
         assert studio.session.counters.snapshot()["prefetches"] == 2, "then keyframe 2 in turn"
     finally:
         client.close()

@@ -53,6 +53,9 @@ log = logging.getLogger("beverse.viser")
 T = TypeVar("T")
 
 PLAY_INTERVAL_S = 1.0
+PREFETCH_DELAY_S = 0.3
+"""How long a tab must stay without a change before its next keyframe is prefetched (a slider dragged right after a
+step never waits behind background work; while playing, the prefetch starts at once)."""
 GRID_SLIDER_STEP = 0.4
 STEP_RANGE = (0.1, 3.2, 0.05)
 MAX_LABEL_SLIDER = 30
@@ -250,6 +253,8 @@ class ClientView:
         self._panel_keys: dict[str, tuple] = {}
         self.pictures = PictureMemo()  # camera panels and depth-debugging pictures (filled ahead: prepare)
         self._to_prepare: StudioFrame | None = None
+        self._prefetch_due: float | None = None  # monotonic time the next-keyframe hint is due (PREFETCH_DELAY_S)
+        self._prefetch_hint: tuple | None = None  # (token, request) the last hint was given for
         self._stats_key: tuple | None = None
         self._published: tuple | None = None
         self.sent_at = 0.0  # perf_counter when the last update was flushed to the browser
@@ -446,6 +451,7 @@ class ClientView:
             self._need_probe |= probe
             self._need_redraw = True
             self._idle.clear()
+            self._prefetch_due = None  # a change: the next-keyframe hint waits for the next quiet moment
         self._wake.set()
 
     def _on_scene(self, _: Any) -> None:
@@ -568,10 +574,15 @@ class ClientView:
     # -- refresh thread ---------------------------------------------------------------------------------------
     def _loop(self) -> None:
         while True:
-            self._wake.wait()
-            self._wake.clear()
+            due = self._prefetch_due
+            woken = self._wake.wait(None if due is None else max(due - time.monotonic(), 0.0))
             if self._stop:
                 return
+            if not woken:  # PREFETCH_DELAY_S without a change: hint the backend at the next keyframe
+                self._prefetch_due = None
+                self._prefetch_next()
+                continue
+            self._wake.clear()
             with self._lock:
                 predict, probe, redraw = self._need_predict, self._need_probe, self._need_redraw
                 self._need_predict = self._need_probe = self._need_redraw = False
@@ -590,8 +601,8 @@ class ClientView:
                 if self._pending():
                     self._wake.set()
                     continue
-                self._prefetch_next()  # computed in the background while the user looks (or play waits)
                 if self.c.play.value and not self._stop:
+                    self._prefetch_next()  # computed in the background while play waits
                     time.sleep(PLAY_INTERVAL_S)
                     if self.c.play.value and not self._stop:
                         scene = self._scene()
@@ -607,7 +618,22 @@ class ClientView:
             if self._pending() or self._to_prepare is not None:
                 self._wake.set()
                 continue
+            if self.frame is not None and self._prefetch_due is None and not self._prefetched_for_view():
+                self._prefetch_due = time.monotonic() + PREFETCH_DELAY_S
             self._idle.set()
+
+    def _prefetched_for_view(self) -> bool:
+        """Whether the hint for the current keyframe and request was given already."""
+        return self._prefetch_hint == (self.current_token(), self.current_request())
+
+    def wait_prefetch_hint(self, timeout: float = 60.0) -> bool:
+        """Block until this tab has hinted the backend at its next keyframe (benchmarks, tests)."""
+        t0 = time.monotonic()
+        while not self._prefetched_for_view():
+            if time.monotonic() - t0 > timeout:
+                return False
+            time.sleep(0.01)
+        return True
 
     def _pending(self) -> bool:
         with self._lock:
@@ -619,6 +645,7 @@ class ClientView:
         if self._stop or self.frame is None:
             return
         tokens = self._scene().sample_tokens
+        self._prefetch_hint = (self.current_token(), self.current_request())
         if len(tokens) > 1:
             try:
                 self.backend.prefetch(tokens[(int(self.c.sample.value) + 1) % len(tokens)], self.current_request(),

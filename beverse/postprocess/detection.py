@@ -178,29 +178,34 @@ def iou_upper_bound(bev: torch.Tensor) -> torch.Tensor:
     return bound / (area[:, None] + area[None, :] - bound).clamp(min=1e-8)
 
 
-def rotate_nms(bev: torch.Tensor, scores: torch.Tensor, iou_threshold: float, pre_max_size: int | None = None,
-               post_max_size: int | None = None) -> torch.Tensor:
-    """Greedy NMS on rotated BEV boxes ``bev [N, 5]`` (x, y, x_size, y_size, yaw).
+def rotated_overlaps(cand: torch.Tensor, iou_threshold: float) -> np.ndarray:
+    """``cand [N, 5]`` BEV boxes -> ``[N, N]`` bool, True at (i, j), i < j, where their rotated IoU > ``iou_threshold``.
 
-    Boxes are sorted by score (descending, stable), the first ``pre_max_size`` kept as candidates; a box is
-    suppressed when its IoU with an already kept box is > ``iou_threshold``. Returns indices into the input, in
-    keep order, at most ``post_max_size``.
-    """
-    order = torch.argsort(scores, descending=True, stable=True)
-    if pre_max_size is not None:
-        order = order[:pre_max_size]
-    cand = bev[order]
+    Exact IoU only for the pairs that can exceed the threshold: IoU = I / (A + B - I) grows with the intersection I,
+    and I is at most min(A, B, area of the overlap of the two boxes' axis-aligned bounding boxes); a pair whose bound
+    is <= the threshold cannot exceed it (disjoint boxes have bound 0)."""
     n = cand.shape[0]
-    # Exact IoU only for the pairs (i < j) that can exceed the threshold: IoU = I / (A + B - I) grows with the
-    # intersection I, and I is at most min(A, B, area of the overlap of the two boxes' axis-aligned bounding boxes);
-    # a pair whose bound is <= the threshold cannot be suppressed (disjoint boxes have bound 0). Then the greedy pass
-    # is a boolean-matrix walk: a kept box suppresses its later over-threshold partners.
     near = torch.triu(iou_upper_bound(cand) > iou_threshold * (1 - 1e-6) - 1e-12, diagonal=1)
     ii, jj = torch.nonzero(near, as_tuple=True)
     over = np.zeros((n, n), dtype=bool)
     if ii.numel():
         hit = (rotated_iou_pairs(cand[ii], cand[jj]) > iou_threshold).cpu().numpy()
         over[ii.cpu().numpy()[hit], jj.cpu().numpy()[hit]] = True
+    return over
+
+
+def rotate_nms(bev: torch.Tensor, scores: torch.Tensor, iou_threshold: float, pre_max_size: int | None = None,
+               post_max_size: int | None = None) -> torch.Tensor:
+    """Greedy NMS on rotated BEV boxes ``bev [N, 5]`` (x, y, x_size, y_size, yaw).
+
+    Boxes are sorted by score (descending, stable), the first ``pre_max_size`` kept as candidates; a box is
+    suppressed when its IoU with an already kept box is > ``iou_threshold`` (:func:`rotated_overlaps`: a boolean
+    matrix walked by :func:`greedy_keep`). Returns indices into the input, in keep order, at most ``post_max_size``.
+    """
+    order = torch.argsort(scores, descending=True, stable=True)
+    if pre_max_size is not None:
+        order = order[:pre_max_size]
+    over = rotated_overlaps(bev[order], iou_threshold)
     keep = greedy_keep(over, post_max_size)
     return order[torch.tensor(keep, dtype=torch.long, device=bev.device)]
 

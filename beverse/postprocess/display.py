@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from beverse.postprocess.detection import Detections, greedy_keep, pairwise_sq_dist, rotated_iou
+from beverse.postprocess.detection import Detections, greedy_keep, pairwise_sq_dist, rotated_overlaps
 
 __all__ = ["DisplayDedupConfig", "DISPLAY_DEDUP_OFF", "dedupe_for_display"]
 
@@ -53,10 +53,10 @@ def dedupe_for_display(det: Detections, cfg: DisplayDedupConfig) -> Detections:
     boxes = det.boxes[order]
     labels = det.labels[order]
     bev = boxes[:, [0, 1, 3, 4, 6]].to(torch.float64)
-    over = (rotated_iou(bev, bev) > cfg.iou_threshold).cpu().numpy()
+    over = rotated_overlaps(bev, cfg.iou_threshold)  # upper triangle, exact IoU only where it can exceed
     close = (pairwise_sq_dist(bev[:, :2]) < cfg.same_class_distance ** 2).cpu().numpy()
     same = (labels[:, None] == labels[None, :]).cpu().numpy()
-    dup = np.triu(over | (close & same), k=1)
+    dup = over | np.triu(close & same, k=1)
     keep = greedy_keep(dup)
     idx = order[torch.tensor(keep, dtype=torch.long, device=order.device)]
     return Detections(det.boxes[idx], det.scores[idx], det.labels[idx])
