@@ -162,3 +162,13 @@ def test_thread_cpu_names_the_thread_that_burned_it():
     t.join()
     used = cpu_delta(after, before)
     assert used.get("cpu-burner", 0.0) >= 280.0, used  # its 300 ms of CPU, to the 10 ms tick
+
+
+def test_bench_boxes_quick():
+    """Counts of shown boxes per keyframe: the de-duplicated ones are a subset of the raw ones, jumps recomputed."""
+    res = run_bench("boxes", "--scene", "scene-0103", timeout=600.0)
+    assert res["bench"] == "boxes" and res["scene"] == "scene-0103" and len(res["keyframes"]) == 2
+    for row in res["keyframes"]:
+        assert 0 <= row["deduplicated"] <= row["raw"] and row["gt"] > 0
+    raw = [r["raw"] for r in res["keyframes"]]
+    assert res["raw"]["max_jump"] == abs(raw[1] - raw[0]) and res["raw"]["mean"] == pytest.approx(sum(raw) / 2)
