@@ -201,3 +201,4 @@ class Studio:
         if self.live is not None:
             self.live.stop()
         self.worker.shutdown()
+        self.session.close()  # the frame pipeline's helper thread

@@ -260,6 +260,8 @@ class ModelWorker:
                 "background_stopped": self.background_stopped}
 
     def shutdown(self) -> None:
+        """Stop background work at its next stage boundary, drop queued calls, wait for the running one."""
+        self._preempt()
         self._executor.shutdown(wait=True, cancel_futures=True)
 
 
