@@ -10,22 +10,16 @@ from __future__ import annotations
 
 import argparse
 import statistics
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bench.common import emit, machine, table
+from bench.common import add_model_arguments, default_checkpoint, emit, machine, table
 from beverse import cli_args
-from beverse.config import PRESETS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="nano", type=cli_args.choice_of(*PRESETS), help="model preset (default nano)")
-    p.add_argument("--dataroot", type=Path, default=Path("sample_data"))
-    p.add_argument("--version", default="v1.0-mini")
-    p.add_argument("--checkpoint", type=Path, default=None,
-                   help="weights (default: sample_data/checkpoints/<config>.pth if it exists, else random)")
+    add_model_arguments(p)
     p.add_argument("--scene", default=None, help="scene name (default: the first)")
     p.add_argument("--keyframes", type=cli_args.positive_int, default=20, help="first N keyframes (default 20)")
     p.add_argument("--score", type=float, default=0.3, help="score threshold of the shown boxes (default 0.3)")
@@ -47,10 +41,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from viewers.frame_builder import FrameOptions
     from viewers.pipeline import FramePipeline
 
-    checkpoint = args.checkpoint
-    default_ckpt = args.dataroot / "checkpoints" / f"{args.config}.pth"
-    if checkpoint is None and default_ckpt.is_file():
-        checkpoint = default_ckpt
+    checkpoint = default_checkpoint(args)
     loaded = load_model(args.config, checkpoint, "cpu", "fp32")
     dataset = BEVerseDataset(args.dataroot, args.version, loaded.model.cfg, split=None, train=False)
     source = DatasetView(dataset)

@@ -180,3 +180,26 @@ def table(headers: list[str], rows: list[list[Any]]) -> str:
 
 def ms(t: Timing) -> tuple[float, float]:
     return (t.min * 1e3, t.median * 1e3)
+
+
+def add_model_arguments(p: Any) -> None:
+    """``--config``, ``--dataroot``, ``--version``, ``--checkpoint`` of the benchmarks that run the studio's model on a
+    dataroot (default: sample_data and its demo checkpoint)."""
+    from pathlib import Path
+
+    from beverse import cli_args
+    from beverse.config import PRESETS
+
+    p.add_argument("--config", default="nano", type=cli_args.choice_of(*PRESETS), help="model preset (default nano)")
+    p.add_argument("--dataroot", type=Path, default=Path("sample_data"))
+    p.add_argument("--version", default="v1.0-mini")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="weights (default: sample_data/checkpoints/<config>.pth if it exists, else random)")
+
+
+def default_checkpoint(args: Any) -> Any:
+    """``args.checkpoint``, else ``<dataroot>/checkpoints/<config>.pth`` where it exists, else None (random)."""
+    if args.checkpoint is not None:
+        return args.checkpoint
+    ckpt = args.dataroot / "checkpoints" / f"{args.config}.pth"
+    return ckpt if ckpt.is_file() else None

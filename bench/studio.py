@@ -44,9 +44,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from bench.common import emit, machine, peak_rss_mib, table
-from beverse import cli_args
-from beverse.config import PRESETS
+from bench.common import add_model_arguments, default_checkpoint, emit, machine, peak_rss_mib, table
 
 TARGETS = {"grid_change_ms": 150.0, "display_toggle_ms": 50.0, "sample_step_ms": 400.0,
            "grid_change_vs_sample_step": 0.35}
@@ -55,11 +53,7 @@ TARGETS = {"grid_change_ms": 150.0, "display_toggle_ms": 50.0, "sample_step_ms":
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from beverse.loading import add_runtime_arguments
 
-    p.add_argument("--config", default="nano", type=cli_args.choice_of(*PRESETS), help="model preset (default nano)")
-    p.add_argument("--dataroot", type=Path, default=Path("sample_data"))
-    p.add_argument("--version", default="v1.0-mini")
-    p.add_argument("--checkpoint", type=Path, default=None,
-                   help="weights (default: sample_data/checkpoints/<config>.pth if it exists, else random)")
+    add_model_arguments(p)
     p.add_argument("--live", action="store_true", help="stream to a real rerun web viewer child process")
     p.add_argument("--no-prefetch", action="store_true", help="as `beverse serve --no-prefetch` (every sample step "
                    "is then a cold one)")
@@ -180,10 +174,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from viewers.rerun_stream import RerunPublisher, grpc_recordings, memory_recordings
     from viewers.viser_app import StudioViser
 
-    checkpoint = args.checkpoint
-    default_ckpt = args.dataroot / "checkpoints" / f"{args.config}.pth"
-    if checkpoint is None and default_ckpt.is_file():
-        checkpoint = default_ckpt
+    checkpoint = default_checkpoint(args)
     t_load = time.perf_counter()
     loaded = load_model(args.config, checkpoint, args.device, args.precision)
     dataset = BEVerseDataset(args.dataroot, args.version, loaded.model.cfg, split=None, train=False)

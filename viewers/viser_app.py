@@ -23,6 +23,7 @@ frustum (or the ground) probes that pixel. Arrow keys on a focused GUI control d
 """
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
@@ -191,6 +192,12 @@ def _sum_depth(frames: Any) -> dict[str, DepthErrorSums]:
         for cam, sm in f.items():
             out[cam] = out.get(cam, DepthErrorSums()) + sm
     return out
+
+
+def _shown_boxes(frame: StudioFrame, threshold: float) -> Callable[[], Any]:
+    """The predicted boxes above ``threshold``, computed on first call only (a panel that is memoised never needs
+    them)."""
+    return functools.cache(lambda: frame.pred_boxes.above(threshold))
 
 
 class PictureMemo:
@@ -722,12 +729,7 @@ class ClientView:
         assert self.frame is not None
         f = self.frame
         det = f.layers.get("3dod")
-        shown: list = []
-
-        def pred() -> Any:
-            if not shown:
-                shown.append(f.pred_boxes.above(view.score_threshold))
-            return shown[0]
+        pred = _shown_boxes(f, view.score_threshold)
         for cam in f.cameras:
             uv = self._panel_uv(f.part, cam.name)
             key = (f.part, det, view.score_threshold, view.show_gt, uv)
@@ -751,12 +753,7 @@ class ClientView:
         view = self._view_state()
         det = frame.layers.get("3dod")
         gt = frame.gt_boxes if view.show_gt else None
-        shown: list = []
-
-        def pred() -> Any:
-            if not shown:
-                shown.append(frame.pred_boxes.above(view.score_threshold))
-            return shown[0]
+        pred = _shown_boxes(frame, view.score_threshold)
         for cam in frame.cameras:
             with self._lock:
                 if self._need_predict or self._need_probe or self._need_redraw or self._stop:
