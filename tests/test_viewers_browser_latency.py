@@ -52,7 +52,11 @@ def test_slider_release_to_redraw(page, servers, tab_view, record_property):
     vis = servers.viser
     known = set(vis.clients)
     context = page.context.browser.new_context(viewport={"width": 1400, "height": 860})
+    studio = servers.studio
+    # this test counts the decoder runs of one slider step: no prefetch meanwhile (tests/test_prefetch.py covers it)
+    was, studio.prefetch_enabled = studio.prefetch_enabled, False
     try:
+        assert studio.worker.wait_background(600)
         pg = context.new_page()
         pg.add_init_script(TIMING_SCRIPT)
         pg.goto(servers.studio.links.viser, wait_until="load")
@@ -104,4 +108,5 @@ def test_slider_release_to_redraw(page, servers, tab_view, record_property):
         assert set(view.last_sent) <= {"/bev/map_pred", "/bev/map_gt", "/bev/map_diff"} and view.last_sent
         assert t_server > 0
     finally:
+        studio.prefetch_enabled = was
         context.close()
