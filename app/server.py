@@ -72,9 +72,9 @@ class ServerOptions:
     max_pending: int = DEFAULT_MAX_PENDING
     """HTTP model requests queued or running at once (past it: 503 + Retry-After)."""
     prefetch: bool = True
+    """A viser tab that is idle has the next keyframe of its scene computed in the background (:class:`app.studio.Studio`)."""
     raw_boxes: bool = False
     """Show the official post-processing's boxes as decoded (no display de-duplication: :class:`viewers.frame_builder.FrameOptions`)."""
-    """A viser tab that is idle has the next keyframe of its scene computed in the background (:class:`app.studio.Studio`)."""
 
     def access_policy(self) -> AccessPolicy:
         return self.policy if self.policy is not None else AccessPolicy.create(self.host)

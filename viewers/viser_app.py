@@ -655,7 +655,7 @@ class ClientView:
         self._prefetch_hint = (self.current_token(), self.current_request())
         if len(tokens) > 1:
             try:
-                self.backend.prefetch(tokens[(int(self.c.sample.value) + 1) % len(tokens)], self.current_request(),
+                self.backend.prefetch(tokens[(int(self.c.sample.value) + 1) % len(tokens)], self._prefetch_hint[1],
                                       self.prepare)
             except Exception:  # a hint: never disturbs the tab
                 log.exception("prefetch hint failed")
@@ -755,13 +755,16 @@ class ClientView:
         gt = frame.gt_boxes if view.show_gt else None
         pred = _shown_boxes(frame, view.score_threshold)
         for cam in frame.cameras:
-            with self._lock:
-                if self._need_predict or self._need_probe or self._need_redraw or self._stop:
-                    return  # the user is doing something: that comes first
+            if self._pending() or self._stop:
+                return  # the user is doing something: that comes first
             self._panel(cam, det, pred, gt, view, self._panel_uv(frame.part, cam.name))
-        name = str(self.c.depth_camera.value)
-        cam = next((cm for cm in frame.cameras if cm.name == name), frame.cameras[0])
+        cam = self._depth_camera(frame)
         self.pictures.get((cam,), "depth", lambda: depth_debug_panels(cam))
+
+    def _depth_camera(self, frame: StudioFrame) -> Any:
+        """The camera the depth-debugging tab shows (its camera selector; the first camera if it is not in frame)."""
+        name = str(self.c.depth_camera.value)
+        return next((cm for cm in frame.cameras if cm.name == name), frame.cameras[0])
 
     def _update_probe_plot(self) -> None:
         p = self.probe
@@ -802,8 +805,7 @@ class ClientView:
         sums = frame_depth_sums(frame)
         seen = self._seen_depth.setdefault(frame.scene_name, {})
         seen[frame.sample_token] = sums
-        name = str(self.c.depth_camera.value)
-        cam = next((cm for cm in frame.cameras if cm.name == name), frame.cameras[0])
+        cam = self._depth_camera(frame)
         if self._depth_key is None or self._depth_key[0] is not cam:
             panels = self.pictures.get((cam,), "depth", lambda: depth_debug_panels(cam))
             for key, handle in self.c.depth_images.items():
