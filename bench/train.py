@@ -1,5 +1,6 @@
 """``beverse bench train``: one training step (forward, fp32 losses, backward, clip, AdamW) in fp32 and in bf16
-autocast, interleaved in the same process on the same batch; prints ``bf16_step_speedup`` = fp32 step / bf16 step.
+autocast, interleaved in the same process on the same batch; prints ``bf16_step_speedup`` = fp32 step / bf16 step, and ``channels_last_step_speedup`` = fp32 step of a trainer
+with standard-layout conv weights (``--contiguous-weights``) / fp32 step of the default (channels-last) trainer.
 
 The batch is real: ``--batch-size`` (default 2, the demo recipe's) training samples of ``--dataroot`` (default the
 bundled ``sample_data``) with their labels and depth targets, collated once (data loading is not timed). The step
@@ -54,20 +55,24 @@ def main(args: argparse.Namespace) -> int:
                 str(args.batch_size), "--max-iters", "1000", "--depth-weight", str(args.depth_weight),
                 "--device", str(device), "--precision", "fp32"] + ([] if args.past_grad else ["--no-past-grad"])
         trainer = Trainer(cfg, parse_args(argv), dataset=dataset)
+        plain = Trainer(cfg, parse_args(argv + ["--contiguous-weights"]), dataset=dataset)
 
-        def step(precision: Precision):
+        def step(precision: Precision, t: Trainer = trainer):
             def run() -> None:
-                trainer.precision = precision
-                trainer.train_step(batch)
+                t.precision = precision
+                t.train_step(batch)
             return run
 
-        t = interleaved({"fp32": step(Precision.FP32), "bf16": step(low)}, reps=reps, warmup=warmup)
+        t = interleaved({"fp32": step(Precision.FP32), "bf16": step(low),
+                         "fp32_contiguous": step(Precision.FP32, plain)}, reps=reps, warmup=warmup)
     res: dict[str, Any] = {
         "bench": "train", "config": cfg.name, "device": str(device), "low_precision": low.value, "quick": bool(args.quick), "reps": reps, "warmup": warmup,
         "batch_size": args.batch_size, "depth_weight": args.depth_weight, "past_grad": bool(args.past_grad),
         "fp32_step_s": t["fp32"].as_dict(), "bf16_step_s": t["bf16"].as_dict(),
         "bf16_step_speedup": t["fp32"].median / t["bf16"].median,
         "bf16_step_speedup_min": t["fp32"].min / t["bf16"].min,
+        "fp32_contiguous_step_s": t["fp32_contiguous"].as_dict(),
+        "channels_last_step_speedup": t["fp32_contiguous"].median / t["fp32"].median,
         "target_bf16_step_speedup": TARGET_SPEEDUP, "cpu_bf16": cpu_has_bf16(),
         "peak_rss_mib": peak_rss_mib(), "machine": machine(),
     }
@@ -76,8 +81,10 @@ def main(args: argparse.Namespace) -> int:
 
 
 def render(r: dict[str, Any]) -> str:
-    rows = [[p, r[f"{p}_step_s"]["min"], r[f"{p}_step_s"]["median"]] for p in ("fp32", "bf16")]
+    rows = [[p, r[f"{p}_step_s"]["min"], r[f"{p}_step_s"]["median"]] for p in ("fp32", "bf16", "fp32_contiguous")]
     return "\n".join([f"training step, {r['config']}, batch {r['batch_size']} ({r['reps']} reps, interleaved):", "",
                       table(["precision", "min (s)", "median (s)"], rows), "",
                       f"bf16_step_speedup {r['bf16_step_speedup']:.2f} (target >= {r['target_bf16_step_speedup']}; "
-                      f"CPU with native bf16: {r['cpu_bf16']})"])
+                      f"CPU with native bf16: {r['cpu_bf16']})",
+                      f"channels_last_step_speedup {r['channels_last_step_speedup']:.2f} (fp32 with NCHW conv weights "
+                      "/ fp32 with the trainer's channels-last weights)"])

@@ -142,8 +142,9 @@ def load_checkpoint(model: nn.Module, path: str | os.PathLike, strict: bool = Tr
 
 def save_checkpoint(model: nn.Module, path: str | os.PathLike, meta: dict[str, Any] | None = None,
                     extra: dict[str, Any] | None = None) -> None:
-    """Write an mmcv-style checkpoint atomically (temp file in the same folder, then rename)."""
-    obj = {"meta": meta or {}, "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}, **(extra or {})}
+    """Write an mmcv-style checkpoint atomically (temp file in the same folder, then rename); tensors in the standard
+    contiguous layout whatever the model's memory format."""
+    obj = {"meta": meta or {}, "state_dict": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, **(extra or {})}
     _atomic_save(obj, Path(path))
 
 

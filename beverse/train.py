@@ -146,7 +146,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-past-grad", action="store_true",
                         help="encode the past frames' images without autograd (saves ~2/3 of the image "
                              "encoder's backward; the present frame trains it)")
+    parser.add_argument("--contiguous-weights", action="store_true",
+                        help="keep convolution weights in the standard NCHW layout (default: channels-last, "
+                             "the same function and a faster step; see channels_last_weights)")
     add_runtime_arguments(parser)
+
+
+def channels_last_weights(module: nn.Module) -> int:
+    """Store every 2-D convolution weight channels-last (NHWC) and every 3-D one channels-last-3d, in place; returns
+    how many were converted. Same function (the layout only), a faster step: oneDNN runs its convolutions and their
+    backward without reorders and the activations follow the weights' layout. Measured on a 2-core AVX-512 CPU,
+    nano fp32, batch 2 (``beverse bench train --json``: ``channels_last_step_speedup``)."""
+    n = 0
+    with torch.no_grad():
+        for m in module.modules():
+            if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d, nn.Conv3d)):
+                fmt = torch.channels_last_3d if m.weight.dim() == 5 else torch.channels_last
+                m.weight.data = m.weight.data.contiguous(memory_format=fmt)
+                n += 1
+    return n
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -493,6 +511,8 @@ class Trainer:
         if self.info.distributed and self.info.device.type == "cuda":
             module = nn.SyncBatchNorm.convert_sync_batchnorm(module)
         module.past_frames_grad = not getattr(args, "no_past_grad", False)
+        if not getattr(args, "contiguous_weights", False):
+            channels_last_weights(module)
         self.module: BEVerse = module
         self.model: nn.Module = module
         if self.info.distributed:
@@ -551,8 +571,9 @@ class Trainer:
         for group in self.optimizer.param_groups:  # the optimizer state may be on another device
             for p in group["params"]:
                 for k, v in self.optimizer.state.get(p, {}).items():
-                    if isinstance(v, torch.Tensor) and k != "step":
-                        self.optimizer.state[p][k] = v.to(p.device)
+                    if isinstance(v, torch.Tensor) and k != "step":  # on the parameter's device and layout
+                        self.optimizer.state[p][k] = (torch.empty_like(p).copy_(v) if v.shape == p.shape
+                                                      else v.to(p.device))
         if "scheduler" in obj:
             self.scheduler.load_state_dict(obj["scheduler"])
         self.iteration = int(obj["iteration"])

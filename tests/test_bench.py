@@ -82,6 +82,17 @@ def test_bench_e2e_quick():
     assert ref["max_abs_outputs"] > 0
 
 
+def test_bench_train_quick():
+    res = run_bench("train", "--config", "nano")
+    assert res["bench"] == "train" and res["batch_size"] == 2 and not res["past_grad"]
+    for key in ("fp32_step_s", "bf16_step_s", "fp32_contiguous_step_s"):
+        assert res[key]["median"] > 0
+    assert res["bf16_step_speedup"] == pytest.approx(res["fp32_step_s"]["median"] / res["bf16_step_s"]["median"])
+    assert res["channels_last_step_speedup"] == pytest.approx(
+        res["fp32_contiguous_step_s"]["median"] / res["fp32_step_s"]["median"])
+    assert isinstance(res["cpu_bf16"], bool)
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
 def test_bench_e2e_cuda_without_cuda_is_one_error_line():
     proc = subprocess.run([sys.executable, "-m", "beverse", "bench", "e2e", "--quick", "--device", "cuda"],

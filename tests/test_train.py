@@ -60,6 +60,41 @@ def test_two_steps_finite_losses_every_key_and_backbone_gradients(tmp_path):
     assert float(norm) <= GRAD_CLIP_NORM * (1 + 1e-4)
 
 
+def test_channels_last_weights_train_like_the_standard_layout(tmp_path):
+    """The default trainer stores conv weights channels-last (a faster step on CPU): same losses and gradients as
+    the standard layout up to float32 rounding, and its checkpoints are written in the standard layout."""
+    cfg = toy_config()
+    ds = FakeBEVDataset(cfg, n=1)
+    batch = fake_collate([ds[0]])
+    fast = Trainer(cfg, _args(tmp_path / "a", "--max-iters", "2"), dataset=ds, collate_fn=fake_collate)
+    plain = Trainer(cfg, _args(tmp_path / "b", "--max-iters", "2", "--contiguous-weights"), dataset=ds,
+                    collate_fn=fake_collate)
+    plain.module.load_state_dict(fast.module.state_dict())
+    convs = [m for m in fast.module.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Conv3d))]
+    assert any(m.weight.dim() == 5 for m in convs)
+    for m in convs:
+        fmt = torch.channels_last_3d if m.weight.dim() == 5 else torch.channels_last
+        assert m.weight.is_contiguous(memory_format=fmt) and m.weight.stride(1) == 1  # channels innermost
+    assert all(m.weight.is_contiguous() and (m.weight[0, :, ...].numel() == m.weight.shape[1] or m.weight.stride(1) > 1)
+               for m in plain.module.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Conv3d)))
+    torch.manual_seed(0)
+    a = fast.train_step(batch)
+    torch.manual_seed(0)
+    b = plain.train_step(batch)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k] == pytest.approx(b[k], rel=1e-3, abs=1e-5), k
+    # the whole gradient points the same way: float32 rounding of the untrained toy's ~1e4 loss, passed through
+    # the focal-loss clamps and the top-k segmentation loss, moves it by ~0.5 % of its norm; a layout bug would
+    # turn it
+    ga = torch.cat([p.grad.flatten() for p in fast.module.parameters() if p.grad is not None])
+    gb = torch.cat([p.grad.flatten() for p in plain.module.parameters() if p.grad is not None])
+    assert float(torch.nn.functional.cosine_similarity(ga, gb, dim=0)) > 0.999
+    fast.save(tmp_path / "fast.pth")
+    saved = _checkpoint(tmp_path / "fast.pth")["state_dict"]
+    assert all(v.is_contiguous() for v in saved.values())
+
+
 def test_future_distribution_inputs_channel_order():
     b, t, h, w = 1, 5, 3, 4
     aligned = {

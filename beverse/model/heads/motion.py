@@ -101,7 +101,8 @@ class MotionHead(nn.Module):
         if noise is None:
             if not self.training:
                 return mu, distributions
-            noise = torch.randn_like(mu)
+            # drawn in the standard layout: one seed gives one sample whatever the activations' memory format
+            noise = torch.randn(mu.shape, dtype=mu.dtype, device=mu.device)
         return mu + torch.exp(log_sigma) * noise, distributions
 
     def forward(self, x: torch.Tensor, future_distribution_inputs: torch.Tensor | None = None,
