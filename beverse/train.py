@@ -47,7 +47,7 @@ from beverse.loading import Precision, add_runtime_arguments, load_model, resolv
 from beverse.config import CLASS_NAMES, PRESETS, BEVerseConfig, ResNetConfig, SwinConfig, get_config
 from beverse.losses import (TASK_DET, TASK_MAP, TASK_MOTION, depth_loss, det_loss, det_targets, map_loss,
                             motion_loss, scale_task_losses)
-from beverse.data.dataset import BEVerseDataset
+from beverse.data.dataset import TRAIN_INFO_CACHE, BEVerseDataset
 from beverse.data.motion_labels import aligned_motion_labels
 from beverse.data.nuscenes import DataError
 from beverse.data.versions import resolve_version
@@ -449,13 +449,14 @@ def build_train_dataset(cfg: BEVerseConfig, args: argparse.Namespace, rank: int 
     depth = getattr(args, "depth_weight", 0.0) > 0
     try:
         split = None if args.split == ALL_SCENES else args.split
-        return BEVerseDataset(args.dataroot, version, cfg, split, train=True, seed=seed, depth_targets=depth)
+        return BEVerseDataset(args.dataroot, version, cfg, split, train=True, seed=seed, depth_targets=depth,
+                              info_cache=TRAIN_INFO_CACHE)
     except DataError:
         # nuScenes-mini has no "train" split: its training scenes are "mini_train"
         if not (args.split == DEFAULT_SPLIT and version.endswith(MINI_SUFFIX)):
             raise
         return BEVerseDataset(args.dataroot, version, cfg, MINI_TRAIN_SPLIT, train=True, seed=seed,
-                              depth_targets=depth)
+                              depth_targets=depth, info_cache=TRAIN_INFO_CACHE)
 
 
 class Trainer:

@@ -755,3 +755,34 @@ def test_eval_items_reuse_decoded_past_images(dataroot, monkeypatch):
     n_first = len(calls)
     train_ds.load_sample("bbbb-scene-a-s3")
     assert n_first >= 18 and len(calls) - n_first >= 18
+
+
+def test_load_image_gives_rgb_pixels_that_outlive_the_file(tmp_path):
+    from beverse.data.dataset import load_image
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (24, 40, 3), dtype=np.uint8)
+    gray = rng.integers(0, 256, (24, 40), dtype=np.uint8)
+    Image.fromarray(rgb).save(tmp_path / "rgb.png")
+    Image.fromarray(gray).save(tmp_path / "gray.png")
+    Image.fromarray(rgb).save(tmp_path / "rgb.jpg", quality=90)
+    a, g, j = (load_image(tmp_path / n) for n in ("rgb.png", "gray.png", "rgb.jpg"))
+    with Image.open(tmp_path / "rgb.jpg") as im:
+        jpeg_pixels = np.asarray(im.convert("RGB"))
+    for n in ("rgb.png", "gray.png", "rgb.jpg"):
+        (tmp_path / n).unlink()  # decoded already: nothing reads the file later
+    assert a.mode == g.mode == j.mode == "RGB"
+    assert np.array_equal(np.asarray(a), rgb)
+    assert np.array_equal(np.asarray(g), np.repeat(gray[..., None], 3, axis=2))
+    assert np.array_equal(np.asarray(j), jpeg_pixels)  # a JPEG, decoded whole
+
+
+def test_sample_info_cache_is_a_bounded_lru(dataroot):
+    cfg = get_config("nano")
+    ds = BEVerseDataset(dataroot, VERSION, cfg, None, train=False, info_cache=3)
+    infos = [ds.info(i) for i in range(len(ds))]
+    assert len(ds._infos) == 3 and list(ds._infos) == [ds.sample_tokens[i] for i in range(len(ds) - 3, len(ds))]
+    assert ds.info(len(ds) - 1) is infos[-1]  # a hit returns the kept object
+    big = BEVerseDataset(dataroot, VERSION, cfg, None, train=False, info_cache=100)
+    for i in range(len(big)):
+        big.info(i)
+    assert len(big._infos) == len(big)

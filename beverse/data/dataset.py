@@ -57,7 +57,10 @@ INFO_CACHE = 256
 IMAGE_CACHE = 48
 """Decoded network-input images kept per process in evaluation mode (LRU; two samples' 3-frame windows of 6
 cameras are 36): the next keyframe of a scene re-uses its past frames' images instead of decoding all 18 again."""
-"""Sample infos kept per process (a bounded LRU: a loader worker's memory does not grow over an epoch)."""
+"""Sample infos kept per process by default (a bounded LRU: a loader worker's memory does not grow over an epoch)."""
+TRAIN_INFO_CACHE = 4096
+"""The training set's: each item reads ~8 infos (its frames and their successors) at ~27 ms per build, in random
+order; 4096 holds a 24 x 40-keyframe set whole (~10-20 KB each pickled, ~60 MB at most per worker)."""
 DECODE_THREADS = 2
 """Threads decoding an evaluation-mode item's new images at once (PIL releases the GIL while it decodes and
 resizes; the studio's next keyframe decodes its 6 new images on both cores)."""
@@ -73,7 +76,8 @@ def load_image(path: Path) -> Image.Image:
         raise DataError(f"missing image file: {path}")
     try:
         with Image.open(path) as im:
-            return im.convert("RGB")
+            im.load()  # decoded now: the image outlives the file (no copy when it is RGB already)
+            return im if im.mode == "RGB" else im.convert("RGB")
     except (UnidentifiedImageError, OSError) as exc:
         raise DataError(f"corrupt image file {path}: {exc}") from exc
 
@@ -109,13 +113,14 @@ class BEVerseDataset(torch.utils.data.Dataset):
             False = the plain in-memory reader; None = the index unless ``$BEVERSE_NO_INDEX=1``.
         index_dir: parent folder of the index (default: beside the tables, else the user cache;
             ``$BEVERSE_INDEX_DIR`` overrides).
+        info_cache: sample infos kept per process (LRU).
     """
 
     def __init__(self, dataroot: str | Path, version: str, config: BEVerseConfig, split: str | None = None,
                  train: bool = False, *, seed: int | None = None,
                  train_resize_lim: tuple[float, float] | None = None, filter_empty_gt: bool = True,
                  depth_targets: bool = False, index: bool | None = None,
-                 index_dir: str | Path | None = None) -> None:
+                 index_dir: str | Path | None = None, info_cache: int = INFO_CACHE) -> None:
         self.dataroot = Path(dataroot)
         self.version = version
         self.config = config
@@ -136,7 +141,8 @@ class BEVerseDataset(torch.utils.data.Dataset):
         self._seed = seed
         self._rng_pid: int | None = None
         self._rng: np.random.Generator | None = None
-        self._infos: OrderedDict[str, SampleInfo] = OrderedDict()  # LRU, INFO_CACHE entries per process
+        self._infos: OrderedDict[str, SampleInfo] = OrderedDict()  # LRU, info_cache entries per process
+        self._info_cache = info_cache
         # evaluation only (its augmentation is a function of the image size): (path, mtime, size) -> (tensor, aug)
         self._decoded: OrderedDict[tuple[str, int, int], tuple[torch.Tensor, Any]] = OrderedDict()
         self._warned_resize = False
@@ -184,7 +190,7 @@ class BEVerseDataset(torch.utils.data.Dataset):
         info = self._infos.get(token)
         if info is None:
             info = self._infos[token] = build_sample_info(self.tables, token, self.camera_names, self.class_names)
-            if len(self._infos) > INFO_CACHE:
+            if len(self._infos) > self._info_cache:
                 self._infos.popitem(last=False)
         else:
             self._infos.move_to_end(token)
