@@ -520,7 +520,9 @@ class Trainer:
             ids = [self.info.local_rank] if self.info.device.type == "cuda" else None
             self.model = nn.parallel.DistributedDataParallel(module, device_ids=ids, find_unused_parameters=True)
         params = [p for p in module.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=WEIGHT_DECAY)
+        # the fused kernel (CPU and CUDA): the same update, 35 vs 150-200 ms per nano step on 2 CPU cores
+        self.optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=WEIGHT_DECAY,
+                                           fused=self.info.device.type in ("cpu", "cuda"))
         self.scheduler = OneCycleScheduler(self.optimizer, self.total_iters)
         self.iteration = 0
         if args.resume:

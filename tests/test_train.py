@@ -75,6 +75,7 @@ def test_channels_last_weights_train_like_the_standard_layout(tmp_path):
     for m in convs:
         fmt = torch.channels_last_3d if m.weight.dim() == 5 else torch.channels_last
         assert m.weight.is_contiguous(memory_format=fmt) and m.weight.stride(1) == 1  # channels innermost
+    assert fast.optimizer.defaults["fused"]  # AdamW's fused kernel
     assert all(m.weight.is_contiguous() and (m.weight[0, :, ...].numel() == m.weight.shape[1] or m.weight.stride(1) > 1)
                for m in plain.module.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Conv3d)))
     torch.manual_seed(0)
