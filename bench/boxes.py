@@ -5,6 +5,10 @@ de-duplication (:mod:`beverse.postprocess.display`), and how much that count jum
 The keyframes go through the studio's frame pipeline with the display de-duplication off (the official
 post-processing's boxes as decoded); each keyframe's boxes are then de-duplicated by the same function the studio
 uses, and both are counted above ``--score`` (the studio's default threshold 0.3). Not a timing: counts only.
+
+Velocities (the "velocity [0, 0] for every box" defect): every GT box moving faster than ``MOVING_MPS`` is matched to
+the highest-scored shown (de-duplicated) box of its class whose centre is within ``MATCH_M``; the result gives the
+GT and predicted speeds of those pairs (median) and the share of them predicted as moving.
 """
 from __future__ import annotations
 
@@ -16,6 +20,7 @@ import numpy as np
 
 from bench.common import add_model_arguments, default_checkpoint, emit, machine, table
 from beverse import cli_args
+from beverse.config import CLASS_NAMES
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,6 +28,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default=None, help="scene name (default: the first)")
     p.add_argument("--keyframes", type=cli_args.positive_int, default=20, help="first N keyframes (default 20)")
     p.add_argument("--score", type=float, default=0.3, help="score threshold of the shown boxes (default 0.3)")
+
+
+MOVING_MPS = 1.0
+"""A GT box faster than this (m/s) counts as moving."""
+MATCH_M = 2.0
+"""Largest centre distance (m, BEV) of a prediction matched to a GT box."""
+
+
+def velocity_pairs(pred: Any, gt: Any, score: float) -> list[tuple[float, float, int]]:
+    """(GT speed, predicted speed, class id), speeds in m/s, for every GT box of ``gt`` moving faster than :data:`MOVING_MPS` that has a
+    prediction of ``pred`` (score >= ``score``, same class, BEV centre within :data:`MATCH_M`; the highest-scored one)."""
+    shown = pred.scores >= score
+    out = []
+    for i in np.flatnonzero(np.linalg.norm(gt.velocity, axis=1) > MOVING_MPS):
+        cand = np.flatnonzero(shown & (pred.labels == gt.labels[i])
+                              & (np.linalg.norm(pred.centers[:, :2] - gt.centers[i, :2], axis=1) <= MATCH_M))
+        if len(cand):
+            j = cand[np.argmax(pred.scores[cand])]
+            out.append((float(np.linalg.norm(gt.velocity[i])), float(np.linalg.norm(pred.velocity[j])),
+                        int(gt.labels[i])))
+    return out
+
+
+def _velocities(pairs: list[tuple[float, float, int]], by_class: bool = True) -> dict[str, Any]:
+    if not pairs:
+        return {"matched_moving": 0}
+    g, p, c = np.asarray(pairs).T
+    out: dict[str, Any] = {"matched_moving": len(pairs), "gt_speed_median": float(np.median(g)),
+                           "pred_speed_median": float(np.median(p)),
+                           "abs_speed_error_median": float(np.median(np.abs(p - g))),
+                           "share_predicted_moving": float(np.mean(p > MOVING_MPS / 2))}
+    if by_class:
+        out["by_class"] = {CLASS_NAMES[k]: _velocities([q for q in pairs if q[2] == k], by_class=False)
+                           for k in sorted({q[2] for q in pairs})}
+    return out
 
 
 def _jumps(counts: list[int]) -> dict[str, float]:
@@ -38,6 +78,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from beverse.postprocess.detection import Detections
     from beverse.postprocess.display import DisplayDedupConfig, dedupe_for_display
     from viewers.dataset_view import DatasetView
+    from viewers.frame import Boxes
     from viewers.frame_builder import FrameOptions
     from viewers.pipeline import FramePipeline
 
@@ -49,6 +90,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     pipe = FramePipeline(loaded.model, source, options=FrameOptions(display_dedup=DisplayDedupConfig()))
     on = DisplayDedupConfig(enabled=True)
     rows = []
+    pairs: list[tuple[float, float, int]] = []
     try:
         for token in scene.sample_tokens[: 2 if args.quick else args.keyframes]:
             f = pipe.frame(token)
@@ -57,6 +99,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                      b.yaw[:, None], b.velocity], 1)
             deduped = dedupe_for_display(Detections(torch.as_tensor(boxes9), torch.as_tensor(b.scores),
                                                     torch.as_tensor(b.labels)), on)
+            if f.gt_boxes is not None:
+                d9 = deduped.boxes.numpy()
+                pairs += velocity_pairs(Boxes.from_bottom_boxes(d9, deduped.labels.numpy(), deduped.scores.numpy()),
+                                        f.gt_boxes, args.score)
             rows.append({"keyframe": f.index_in_scene, "raw": int((b.scores >= args.score).sum()),
                          "deduplicated": int((deduped.scores >= args.score).sum()),
                          "gt": None if f.gt_boxes is None else len(f.gt_boxes)})
@@ -66,7 +112,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "bench": "boxes", "config": args.config, "checkpoint": None if checkpoint is None else str(checkpoint),
         "scene": scene.name, "score": args.score, "keyframes": rows,
         "raw": _jumps([r["raw"] for r in rows]), "deduplicated": _jumps([r["deduplicated"] for r in rows]),
-        "machine": machine(),
+        "velocity": _velocities(pairs), "machine": machine(),
     }
     if all(r["gt"] is not None for r in rows):
         res["gt"] = _jumps([r["gt"] for r in rows])
@@ -76,8 +122,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def render(r: dict[str, Any]) -> str:
     keys = [k for k in ("raw", "deduplicated", "gt") if k in r]
     rows = [[k, r[k]["mean"], r[k]["max_jump"], r[k]["median_jump"]] for k in keys]
-    return (f"bench boxes: {r['config']} on {r['scene']}, {len(r['keyframes'])} keyframes, score >= {r['score']}\n"
-            + table(["boxes", "mean per keyframe", "largest jump", "median jump"], rows))
+    weights = r["checkpoint"] or "random weights (no checkpoint given or found)"
+    return (f"bench boxes: {r['config']} ({weights}) on {r['scene']}, {len(r['keyframes'])} keyframes, "
+            f"score >= {r['score']}\n"
+            + table(["boxes", "mean per keyframe", "largest jump", "median jump"], rows) + "\n" + _render_velocity(r))
+
+
+def _render_velocity(r: dict[str, Any]) -> str:
+    v = r["velocity"]
+    if not v["matched_moving"]:
+        return f"velocity: no GT box moving faster than {MOVING_MPS} m/s has a shown prediction within {MATCH_M} m"
+    return (f"velocity: {v['matched_moving']} GT boxes moving > {MOVING_MPS} m/s with a shown prediction within "
+            f"{MATCH_M} m: GT speed median {v['gt_speed_median']:.2f} m/s, predicted {v['pred_speed_median']:.2f}, "
+            f"|error| median {v['abs_speed_error_median']:.2f}; {100 * v['share_predicted_moving']:.0f} % predicted "
+            f"moving (> {MOVING_MPS / 2} m/s)" + "".join(
+                f"\n  {name}: {c['matched_moving']} matched, GT {c['gt_speed_median']:.2f} m/s, predicted "
+                f"{c['pred_speed_median']:.2f}, {100 * c['share_predicted_moving']:.0f} % moving"
+                for name, c in v["by_class"].items()))
 
 
 def main(args: argparse.Namespace) -> int:

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -183,3 +184,26 @@ def test_bench_boxes_quick():
         assert 0 <= row["deduplicated"] <= row["raw"] and row["gt"] > 0
     raw = [r["raw"] for r in res["keyframes"]]
     assert res["raw"]["max_jump"] == abs(raw[1] - raw[0]) and res["raw"]["mean"] == pytest.approx(sum(raw) / 2)
+    v = res["velocity"]
+    assert v["matched_moving"] >= 0
+    if v["matched_moving"]:
+        assert v["gt_speed_median"] > 1.0 and 0.0 <= v["share_predicted_moving"] <= 1.0
+
+
+def test_velocity_pairs_match_moving_gt_to_the_best_shown_box_of_its_class():
+    from bench.boxes import velocity_pairs
+    from viewers.frame import Boxes
+
+    def boxes(rows, labels, scores=None):  # rows: (x, y, vx, vy)
+        b9 = np.array([[x, y, 0, 4, 2, 1.5, 0, vx, vy] for x, y, vx, vy in rows], float).reshape(-1, 9)
+        return Boxes.from_bottom_boxes(b9, np.asarray(labels), None if scores is None else np.asarray(scores, float))
+
+    gt = boxes([(0, 0, 3, 4), (10, 0, 0.5, 0), (20, 0, 2, 0), (30, 0, 0, -2)], [0, 0, 0, 8])
+    pred = boxes([(0.5, 0, 0, 1), (1.0, 0, 6, 8),  # two near the 5 m/s car: the higher score (6, 8) wins
+                  (10, 0, 9, 9),                   # near a GT at 0.5 m/s: not moving, not counted
+                  (23, 0, 2, 0),                   # 3 m from the 2 m/s car: too far
+                  (30, 1, 0, -1.5),                # the 2 m/s pedestrian (class 8)
+                  (30, 0, 5, 0)],                  # a car on the pedestrian: other class
+                 [0, 0, 0, 0, 8, 0], [0.5, 0.9, 0.9, 0.9, 0.4, 0.2])
+    assert velocity_pairs(pred, gt, 0.3) == [(5.0, 10.0, 0), (2.0, 1.5, 8)]
+    assert velocity_pairs(pred, gt, 0.45) == [(5.0, 10.0, 0)]  # the pedestrian's box is below the threshold
