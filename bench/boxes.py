@@ -37,12 +37,13 @@ MATCH_M = 2.0
 
 
 def velocity_pairs(pred: Any, gt: Any, score: float) -> list[tuple[float, float, int]]:
-    """(GT speed, predicted speed, class id), speeds in m/s, for every GT box of ``gt`` moving faster than :data:`MOVING_MPS` that has a
-    prediction of ``pred`` (score >= ``score``, same class, BEV centre within :data:`MATCH_M`; the highest-scored one)."""
-    shown = pred.scores >= score
+    """(GT speed, predicted speed, class id), speeds in m/s, for every GT box of ``gt`` moving faster than
+    :data:`MOVING_MPS` that has a prediction of ``pred`` (score >= ``score``, same class, BEV centre within
+    :data:`MATCH_M`; the highest-scored one)."""
+    pred = pred.above(score)
     out = []
     for i in np.flatnonzero(np.linalg.norm(gt.velocity, axis=1) > MOVING_MPS):
-        cand = np.flatnonzero(shown & (pred.labels == gt.labels[i])
+        cand = np.flatnonzero((pred.labels == gt.labels[i])
                               & (np.linalg.norm(pred.centers[:, :2] - gt.centers[i, :2], axis=1) <= MATCH_M))
         if len(cand):
             j = cand[np.argmax(pred.scores[cand])]

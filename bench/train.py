@@ -1,6 +1,7 @@
 """``beverse bench train``: one training step (forward, fp32 losses, backward, clip, AdamW) in fp32 and in bf16
-autocast, interleaved in the same process on the same batch; prints ``bf16_step_speedup`` = fp32 step / bf16 step, and ``channels_last_step_speedup`` = fp32 step of a trainer
-with standard-layout conv weights (``--contiguous-weights``) / fp32 step of the default (channels-last) trainer.
+autocast, interleaved in the same process on the same batch; prints ``bf16_step_speedup`` = fp32 step / bf16 step,
+and ``channels_last_step_speedup`` = fp32 step of a trainer with standard-layout conv weights
+(``--contiguous-weights``) / fp32 step of the default (channels-last) trainer.
 
 The batch is real: ``--batch-size`` (default 2, the demo recipe's) training samples of ``--dataroot`` (default the
 bundled ``sample_data``) with their labels and depth targets, collated once (data loading is not timed). The step
@@ -57,10 +58,10 @@ def main(args: argparse.Namespace) -> int:
         trainer = Trainer(cfg, parse_args(argv), dataset=dataset)
         plain = Trainer(cfg, parse_args(argv + ["--contiguous-weights"]), dataset=dataset)
 
-        def step(precision: Precision, t: Trainer = trainer):
+        def step(precision: Precision, runner: Trainer = trainer):
             def run() -> None:
-                t.precision = precision
-                t.train_step(batch)
+                runner.precision = precision
+                runner.train_step(batch)
             return run
 
         t = interleaved({"fp32": step(Precision.FP32), "bf16": step(low),

@@ -152,19 +152,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_runtime_arguments(parser)
 
 
-def channels_last_weights(module: nn.Module) -> int:
-    """Store every 2-D convolution weight channels-last (NHWC) and every 3-D one channels-last-3d, in place; returns
-    how many were converted. Same function (the layout only), a faster step: oneDNN runs its convolutions and their
+def channels_last_weights(module: nn.Module) -> None:
+    """Store every 2-D convolution weight channels-last (NHWC) and every 3-D one channels-last-3d, in place. Same
+    function (the layout only), a faster step: oneDNN runs its convolutions and their
     backward without reorders and the activations follow the weights' layout. Measured on a 2-core AVX-512 CPU,
     nano fp32, batch 2 (``beverse bench train --json``: ``channels_last_step_speedup``)."""
-    n = 0
     with torch.no_grad():
         for m in module.modules():
             if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d, nn.Conv3d)):
                 fmt = torch.channels_last_3d if m.weight.dim() == 5 else torch.channels_last
                 m.weight.data = m.weight.data.contiguous(memory_format=fmt)
-                n += 1
-    return n
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -447,16 +444,17 @@ def build_train_dataset(cfg: BEVerseConfig, args: argparse.Namespace, rank: int 
     version = resolve_version(args.dataroot, args.version)
     seed = args.seed * 1000 + rank
     depth = getattr(args, "depth_weight", 0.0) > 0
-    try:
-        split = None if args.split == ALL_SCENES else args.split
+    def dataset(split: str | None) -> BEVerseDataset:
         return BEVerseDataset(args.dataroot, version, cfg, split, train=True, seed=seed, depth_targets=depth,
                               info_cache=TRAIN_INFO_CACHE)
+
+    try:
+        return dataset(None if args.split == ALL_SCENES else args.split)
     except DataError:
         # nuScenes-mini has no "train" split: its training scenes are "mini_train"
         if not (args.split == DEFAULT_SPLIT and version.endswith(MINI_SUFFIX)):
             raise
-        return BEVerseDataset(args.dataroot, version, cfg, MINI_TRAIN_SPLIT, train=True, seed=seed,
-                              depth_targets=depth, info_cache=TRAIN_INFO_CACHE)
+        return dataset(MINI_TRAIN_SPLIT)
 
 
 class Trainer:

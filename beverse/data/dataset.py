@@ -54,13 +54,13 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 EMPTY_GT_RETRIES = 20
 INFO_CACHE = 256
-IMAGE_CACHE = 48
-"""Decoded network-input images kept per process in evaluation mode (LRU; two samples' 3-frame windows of 6
-cameras are 36): the next keyframe of a scene re-uses its past frames' images instead of decoding all 18 again."""
 """Sample infos kept per process by default (a bounded LRU: a loader worker's memory does not grow over an epoch)."""
 TRAIN_INFO_CACHE = 4096
 """The training set's: each item reads ~8 infos (its frames and their successors) at ~27 ms per build, in random
 order; 4096 holds a 24 x 40-keyframe set whole (~10-20 KB each pickled, ~60 MB at most per worker)."""
+IMAGE_CACHE = 48
+"""Decoded network-input images kept per process in evaluation mode (LRU; two samples' 3-frame windows of 6
+cameras are 36): the next keyframe of a scene re-uses its past frames' images instead of decoding all 18 again."""
 DECODE_THREADS = 2
 """Threads decoding an evaluation-mode item's new images at once (PIL releases the GIL while it decodes and
 resizes; the studio's next keyframe decodes its 6 new images on both cores)."""
