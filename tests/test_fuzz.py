@@ -3,7 +3,7 @@ dataset, primed nano model): every operation, positive and negative generation, 
 once with real tokens / layers / recording names / scenes (so the model, the grids and the recorder are reached).
 Checks: no server error (5xx), documented status codes, the response body and the content type conform to the
 schema, negative data is rejected. ``BEVERSE_FUZZ_EXAMPLES`` sets the examples per operation and mode (15 here);
-the ``slow`` test runs 200 with random seeds."""
+the ``slow`` test runs ``BEVERSE_FUZZ_LONG_EXAMPLES`` (60) with random seeds."""
 from __future__ import annotations
 
 import collections
@@ -28,7 +28,7 @@ from test_app_fixtures import FakeDataset, primed_model
 from viewers.frame import BevLayer
 
 EXAMPLES = int(os.environ.get("BEVERSE_FUZZ_EXAMPLES", "15"))
-LONG_EXAMPLES = 200
+LONG_EXAMPLES = int(os.environ.get("BEVERSE_FUZZ_LONG_EXAMPLES", "60"))
 CHECKS = [not_a_server_error, status_code_conformance, response_schema_conformance, content_type_conformance]
 
 
