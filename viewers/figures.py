@@ -3,10 +3,13 @@ a sample of the model's predictions (cameras with predicted boxes, BEV map and m
 
 ``python -m viewers.figures data --dataroot sample_data --out docs/data_sample.png``
 ``python -m viewers.figures predict --dataroot sample_data --checkpoint sample_data/checkpoints/nano.pth --out docs/prediction_sample.png``
+``python -m viewers.figures training --log training/nano_ft10k_log.jsonl --total 10000 --out docs/training_nano_ft10k.png``
+(loss curves of a training log: :mod:`viewers.training_curves`)
 """
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -178,7 +181,7 @@ def _write(path: str, rgb: np.ndarray) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m viewers.figures", description=__doc__.splitlines()[0])
-    p.add_argument("kind", choices=["data", "predict"])
+    p.add_argument("kind", choices=["data", "predict", "training"])
     p.add_argument("--dataroot", default="sample_data")
     p.add_argument("--version", default=None)
     p.add_argument("--split", default=None)
@@ -186,8 +189,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--index", type=int, default=20, help="sample index in the dataset")
     p.add_argument("--score", type=float, default=0.3)
+    p.add_argument("--log", action="append", default=[], help="training: a log.jsonl (repeat to merge, oldest first)")
+    p.add_argument("--total", type=int, default=None, help="training: the schedule length the x axes span")
+    p.add_argument("--title", default=None, help="training: the picture's title")
+    p.add_argument("--mark", action="append", default=[], metavar="ITER=LABEL",
+                   help="training: a dashed vertical at ITER named LABEL (repeatable)")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
+    if args.kind == "training":
+        from beverse.train_log import read_log
+        from viewers.training_curves import training_figure
+
+        if not args.log:
+            p.error("training needs --log")
+        try:
+            marks = [(int(m.split("=", 1)[0]), m.split("=", 1)[1]) for m in args.mark]
+        except (ValueError, IndexError):
+            p.error("--mark takes ITER=LABEL, e.g. 400='24 scenes'")
+        try:
+            rows = read_log(*args.log)
+            _write(args.out, training_figure(rows, args.total, args.title, marks=marks))
+        except (OSError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return 0
     if args.kind == "data":
         cfg, ds = _dataset(args, args.config or "tiny")
         item = ds[args.index]
