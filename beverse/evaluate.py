@@ -88,8 +88,12 @@ _TP_ERRORS: dict[str, str] = {"mATE": "trans_err", "mASE": "scale_err", "mAOE": 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, type=cli_args.choice_of(*PRESETS),
                         help="preset name (beverse.config.PRESETS)")
-    parser.add_argument("--checkpoint", default=None,
-                        help=f"model weights (default for {DEMO_CONFIG!r}: {DEMO_CHECKPOINT})")
+    weights = parser.add_mutually_exclusive_group()
+    weights.add_argument("--checkpoint", default=None,
+                         help=f"model weights (default for {DEMO_CONFIG!r}: {DEMO_CHECKPOINT})")
+    weights.add_argument("--random-init", type=cli_args.non_negative_int, default=None, metavar="SEED",
+                         help="score a freshly initialised model (seed SEED, the trainer's from-scratch init) "
+                              "instead of a checkpoint: the untrained floor")
     parser.add_argument("--dataroot", required=True, help="nuScenes-schema dataroot")
     parser.add_argument("--version", default=None, help="table folder (default: the only v1.0-* in the dataroot)")
     parser.add_argument("--split", default=None, help="scene split (default: all scenes)")
@@ -358,12 +362,17 @@ def main(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = get_config(args.config)
-    checkpoint = Path(args.checkpoint) if args.checkpoint else default_checkpoint(args.config)
+    seed = getattr(args, "random_init", None)
+    if seed is not None:
+        checkpoint = None
+    else:
+        checkpoint = Path(args.checkpoint) if args.checkpoint else default_checkpoint(args.config)
     version = resolve_version(args.dataroot, args.version)
     info = setup_distributed(args.device)  # under torchrun: this rank's process group and device
     try:
-        loaded = load_model(cfg, checkpoint, device=info.device, precision=args.precision)
-        print(f"loaded {checkpoint} on {loaded.device} ({loaded.precision.value})"
+        loaded = load_model(cfg, checkpoint, device=info.device, precision=args.precision, init_seed=seed)
+        what = checkpoint if checkpoint is not None else f"untrained {cfg.name} (fresh init, seed {seed})"
+        print(f"loaded {what} on {loaded.device} ({loaded.precision.value})"
               + (f", rank {info.rank} of {info.world_size}" if info.distributed else ""), file=sys.stderr)
         dataset = BEVerseDataset(args.dataroot, version, cfg, args.split, train=False)
         evaluate(cfg, loaded.model, dataset, args.out, batch_size=args.batch_size, workers=args.workers,

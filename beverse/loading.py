@@ -23,6 +23,7 @@ from beverse.checkpoint import load_checkpoint
 from beverse.config import BEVerseConfig, get_config
 from beverse.inference.fuse import fuse as compile_fused
 from beverse.model.beverse import BEVerse
+from beverse.model.init import fresh_model
 from beverse.precision import (CPU_BF16_FLAGS, PRECISION_CHOICES, Precision, cpu_flags, cpu_has_bf16,
                                resolve_precision)
 
@@ -78,9 +79,12 @@ def resolve_device(name: str | torch.device = "auto") -> torch.device:
 
 
 def load_model(config: str | BEVerseConfig, checkpoint: str | Path | None, device: str | torch.device = "auto",
-               precision: str | Precision = "fp32", fuse: bool = True) -> LoadedModel:
+               precision: str | Precision = "fp32", fuse: bool = True, init_seed: int | None = None) -> LoadedModel:
     """Build the preset, load ``checkpoint`` strictly (``weights_only=True``; ``None`` = random weights), switch to
     eval mode, move to ``device`` and, with ``fuse``, compile the fused inference model for ``precision``.
+
+    Random weights with ``init_seed``: the seeded fresh initialisation of :func:`beverse.model.init.fresh_model`
+    (reproducible, focal-loss priors included); without it, ``BEVerse(cfg)`` under torch's current RNG.
 
     Raises ``KeyError`` for an unknown preset, :class:`beverse.checkpoint.CheckpointError` for a checkpoint that
     cannot be read or does not fit, :class:`DeviceError` / ``ValueError`` for a device or precision that is not
@@ -88,7 +92,9 @@ def load_model(config: str | BEVerseConfig, checkpoint: str | Path | None, devic
     cfg = get_config(config) if isinstance(config, str) else config
     dev = resolve_device(device)
     prec = resolve_precision(precision, dev)
-    model = BEVerse(cfg)
+    if checkpoint is not None and init_seed is not None:
+        raise ValueError("a checkpoint and an init seed exclude each other (the seed initialises random weights)")
+    model = BEVerse(cfg) if init_seed is None else fresh_model(cfg, init_seed)
     if checkpoint is not None:
         load_checkpoint(model, checkpoint, strict=True)
     model = model.eval().to(dev)

@@ -52,6 +52,7 @@ from beverse.data.motion_labels import aligned_motion_labels
 from beverse.data.nuscenes import DataError
 from beverse.data.versions import resolve_version
 from beverse.model.beverse import BEVerse
+from beverse.model.init import apply_prior_init, fresh_model
 from beverse.model.resnet import convert_torchvision_resnet
 from beverse.model.swin import convert_imagenet_swin
 from beverse.schedule import OneCycleScheduler
@@ -87,17 +88,6 @@ FUTURE_INPUT_KEYS: tuple[str, ...] = (MOTION_SEGMENTATION, INSTANCE_CENTERNESS, 
 # Command line
 # ---------------------------------------------------------------------------------------------------------------
 ALL_SCENES = "all"
-
-
-def apply_prior_init(model: BEVerse) -> None:
-    """The init the official configs intend but never apply (docs/PAPER_TO_CODE.md §11, docs/QUIRKS.md #20): focal-loss prior bias -2.19 on the
-    CenterPoint heatmaps and the motion centerness head. Makes from-scratch training start from sane losses."""
-    decoders = model.pts_bbox_head.task_decoders
-    with torch.no_grad():
-        if "3dod" in decoders:
-            decoders["3dod"].init_heatmap_bias()
-        if "motion" in decoders:
-            decoders["motion"].init_center_bias()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -379,11 +369,7 @@ def reinit_modules(model: BEVerse, patterns: Sequence[str], seed: int = 0) -> li
             raise ValueError(f"--reinit {pat!r} matches no module of {model.cfg.name} "
                              f"(module names look like {names[len(names) // 2]!r})")
         matched += [n for n in hits if n not in matched]
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        fresh = BEVerse(model.cfg)
-        apply_prior_init(fresh)
-    fresh_state = fresh.state_dict()
+    fresh_state = fresh_model(model.cfg, seed).state_dict()
     own = model.state_dict()
     with torch.no_grad():
         for key, value in own.items():

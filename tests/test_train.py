@@ -353,7 +353,8 @@ def test_init_from_weights_starts_a_new_schedule(tmp_path):
 def test_reinit_gives_matched_modules_their_from_scratch_init(tmp_path):
     from beverse.checkpoint import export_weights
     from beverse.model.beverse import BEVerse
-    from beverse.train import apply_prior_init, reinit_modules
+    from beverse.model.init import apply_prior_init
+    from beverse.train import reinit_modules
 
     cfg = toy_config()
     ds = FakeBEVDataset(cfg, n=2)
