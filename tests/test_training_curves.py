@@ -90,7 +90,7 @@ def test_figures_cli_draws_a_log_and_refuses_a_bad_one(tmp_path, capsys):
     assert figures_main(["training", "--log", str(log), "--total", "1000", "--mark", "100=switch",
                          "--out", str(out)]) == 0
     pic = cv2.imread(str(out))
-    assert pic is not None and pic.shape[0] > 300 and pic.shape[1] == 3 * PanelGeometry().width
+    assert pic is not None and pic.shape[0] > 300 and pic.shape[1] == 4 * PanelGeometry().width
     log.write_text('{"iteration": 1}\n{broken\n{"iteration": 2}\n')
     assert figures_main(["training", "--log", str(log), "--out", str(tmp_path / "x.png")]) == 2
     assert "log.jsonl:2: not JSON" in capsys.readouterr().err

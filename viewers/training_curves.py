@@ -2,8 +2,8 @@
 
 Each panel: the logged window means (light) and their running mean over ``smooth`` rows (dark) against the
 iteration; the x axis spans the whole schedule when its length is given, so the picture shows how far along the
-run is. The y range is robust (values above the 99th percentile are drawn at the top edge), so one spike does not
-flatten the curve.
+run is. The y range is robust (values above the 97th percentile are drawn at the top edge; a far excursion is named), so
+the first steep iterations or a spike do not flatten the rest of the curve.
 
 ``python -m viewers.figures training --log training/nano_ft10k_log.jsonl --total 10000 --out docs/training_nano_ft10k.png``
 """
@@ -21,6 +21,8 @@ __all__ = ["Panel", "DEFAULT_PANELS", "nice_ticks", "running_mean", "training_fi
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 INK = (40, 40, 40)
 GRID = (225, 225, 225)
+CLIP_PERCENTILE = 97.0
+"""Values above this percentile of a panel are drawn at its top edge."""
 
 
 @dataclass(frozen=True)
@@ -36,8 +38,10 @@ DEFAULT_PANELS = (
     Panel("loss", "total loss", (30, 30, 30)),
     Panel("3dod_sum", "detection loss (6 groups)", (214, 96, 20)),
     Panel("map_sum", "map loss (semantic seg.)", (30, 120, 200)),
-    Panel("motion_sum", "motion loss", (150, 60, 170)),
     Panel("depth.loss_depth", "depth loss (auxiliary)", (40, 150, 80)),
+    Panel("motion_sum", "motion loss", (150, 60, 170)),
+    Panel("motion.loss_motion_flow", "motion flow loss (L1)", (190, 90, 150)),
+    Panel("grad_norm", "gradient norm (before clipping)", (150, 110, 40)),
     Panel("lr", "learning rate", (120, 120, 120)),
 )
 
@@ -117,7 +121,7 @@ def _panel(xs: np.ndarray, ys: np.ndarray, panel: Panel, x1: float, smooth: int,
     if len(xs) == 0:
         _text(img, "not logged", (g.width // 2, g.height // 2), 0.5, (150, 150, 150), "centre")
         return img
-    lo, hi = float(ys.min()), float(np.percentile(ys, 99))
+    lo, hi = float(ys.min()), float(np.percentile(ys, CLIP_PERCENTILE))
     pad = 0.06 * (hi - lo) if hi > lo else max(abs(hi) * 0.05, 1e-12)
     y0, y1 = lo - pad, hi + pad
     x0 = 0.0
@@ -146,6 +150,9 @@ def _panel(xs: np.ndarray, ys: np.ndarray, panel: Panel, x1: float, smooth: int,
         cv2.polylines(img, [np.round(pts * 4).astype(np.int32).reshape(-1, 1, 2)], False, colour, thickness,
                       cv2.LINE_AA, shift=2)
 
+    if float(ys.max()) > y1 + 0.5 * (y1 - y0):  # name real excursions, not the noise above the percentile
+        _text(img, f"clipped above: max {_fmt(float(ys.max()), step)}", (g.width - g.right - 6, g.top + 9),
+              0.36, (120, 120, 120), "right")
     light = tuple(int(255 - 0.3 * (255 - c)) for c in panel.colour)
     line(ys, light, 1)
     line(running_mean(ys, smooth), panel.colour, 2)
@@ -156,7 +163,7 @@ def _panel(xs: np.ndarray, ys: np.ndarray, panel: Panel, x1: float, smooth: int,
 
 
 def training_figure(rows: Sequence[dict[str, Any]], total_iters: int | None = None, title: str | None = None,
-                    panels: Sequence[Panel] = DEFAULT_PANELS, smooth: int = 11, columns: int = 3,
+                    panels: Sequence[Panel] = DEFAULT_PANELS, smooth: int = 11, columns: int = 4,
                     geometry: PanelGeometry = PanelGeometry(),
                     marks: Sequence[tuple[int, str]] = ()) -> np.ndarray:
     """RGB uint8 ``[H, W, 3]`` picture of a training log ``rows`` (:func:`beverse.train_log.read_log` order).
