@@ -154,10 +154,11 @@ def _panel(xs: np.ndarray, ys: np.ndarray, panel: Panel, x1: float, smooth: int,
         _text(img, f"clipped above: max {_fmt(float(ys.max()), step)}", (g.width - g.right - 6, g.top + 9),
               0.36, (120, 120, 120), "right")
     light = tuple(int(255 - 0.3 * (255 - c)) for c in panel.colour)
+    smoothed = running_mean(ys, smooth)
     line(ys, light, 1)
-    line(running_mean(ys, smooth), panel.colour, 2)
-    last = running_mean(ys, smooth)[-1]
-    _text(img, f"now {_fmt(float(last), abs(last) / 100 or 1.0)}", (g.width - g.right - 4, 12), 0.4,
+    line(smoothed, panel.colour, 2)
+    last = float(smoothed[-1])
+    _text(img, f"now {_fmt(last, abs(last) / 100 or 1.0)}", (g.width - g.right - 4, 12), 0.4,
           panel.colour, "right")
     return img
 
