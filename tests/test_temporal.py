@@ -1,8 +1,15 @@
-"""Spatio-temporal encoder: conv2d-form causal conv == Conv3d, quirks of alignment and invalid-frame fill."""
+"""Spatio-temporal encoder: conv2d-form causal conv == Conv3d, quirks of alignment and invalid-frame fill, and the
+alignment's geometry on real synthetic scenes."""
+from pathlib import Path
+
+import numpy as np
+import pytest
 import torch
 import torch.nn.functional as F
 
-from beverse.config import BEVGrid, DET_GRID, TemporalConfig
+from beverse.config import BEVGrid, DET_GRID, TemporalConfig, get_config
+from beverse.data.augmentation import BevAug, bev_aug_matrix
+from beverse.data.dataset import BEVerseDataset
 from beverse.geometry import pose_vec_to_mat, warp_bev
 from beverse.model.temporal import Temporal3DConvModel, align_past_frames, causal_conv3d, fill_invalid_past
 
@@ -65,3 +72,78 @@ def test_temporal_model_shapes_params_and_egopose():
         y3 = m(x, ego3, torch.ones(2, 7, dtype=torch.bool))
     assert y.shape == (2, 8, 16, 16)
     assert not torch.allclose(y, y3)
+
+
+SAMPLE_DATA = Path(__file__).resolve().parents[1] / "sample_data"
+
+
+def _classes(indices: torch.Tensor) -> torch.Tensor:
+    """Map indices ``[H, W]`` -> one-hot ``[3, H, W]`` float of the classes divider, crossing, boundary."""
+    return torch.stack([(indices == c).float() for c in (1, 2, 3)])
+
+
+def _iou(a: torch.Tensor, b: torch.Tensor, where: torch.Tensor | None = None) -> float:
+    a, b = a > 0.5, b > 0.5
+    if where is not None:
+        a, b = a & where, b & where
+    return ((a & b).sum() / (a | b).sum().clamp(min=1)).item()
+
+
+@pytest.mark.skipif(not SAMPLE_DATA.is_dir(), reason="no sample_data")
+def test_alignment_puts_a_past_frames_static_map_onto_the_present():
+    """End to end on the synthetic scenes: the map raster of keyframe k-2 (its own ego frame, as the dataset draws
+    it), aligned with the dataset's ``future_egomotions`` of keyframe k, lands on keyframe k's map raster; not
+    aligning, or aligning with the reversed motion, lands measurably worse wherever the map changes under the ego's
+    3-10 m of travel (crossings, junctions), so a sign or direction error in the warp cannot hide."""
+    cfg = get_config("nano")
+    ds = BEVerseDataset(SAMPLE_DATA, "v1.0-mini", cfg, None)
+    grid = ds.map_grid
+    checked = []
+    for k in range(2, len(ds), 6):
+        if len(checked) == 6:
+            break
+        if ds.window(k)[0] < 0:
+            continue
+        present = ds[k]
+        ego = present["future_egomotions"][None]  # [1, 7, 6]
+        travelled = ego[0, :2, :2].sum(0).norm().item()
+        if travelled < 3.0:
+            continue
+        x = torch.stack([_classes(ds[j]["semantic_indices"]) for j in (k - 2, k - 1, k)])[None]  # [1, 3, 3, H, W]
+        target = x[0, 2]
+        # compare only where both warps see inside the past frame's map (the rest is zero fill by construction)
+        seen = (align_past_frames(torch.ones_like(x), ego, grid)[0, 0, 0] > 0.99) & \
+            (align_past_frames(torch.ones_like(x), -ego, grid)[0, 0, 0] > 0.99)
+        aligned = _iou(align_past_frames(x, ego, grid)[0, 0], target, seen)
+        unaligned = _iou(x[0, 0], target, seen)
+        reversed_ = _iou(align_past_frames(x, -ego, grid)[0, 0], target, seen)
+        if unaligned > 0.9:  # lines parallel to the motion only: the raster does not change with the translation
+            continue
+        checked.append((aligned, unaligned, reversed_))
+        assert aligned > unaligned + 0.05 and aligned > reversed_ + 0.05, (k, travelled, aligned, unaligned, reversed_)
+    assert len(checked) == 6
+    assert np.mean([c[0] for c in checked]) > 0.75
+
+
+def test_alignment_commutes_with_the_bev_augmentation():
+    """Aligning augmented maps with ``A C inv(A)`` equals augmenting the aligned maps: the rotation, scale and flips
+    of the training augmentation do not change where a past frame lands."""
+    grid = BEVGrid((-16.0, 16.0, 0.5), (-16.0, 16.0, 0.5))
+    x = torch.zeros(1, 3, 1, 64, 64)
+    for f in range(3):  # a static 8 m square ahead of an ego that drives 3 m forward (+x) per frame
+        c = 32 + int(round((3.0 * (2 - f)) / 0.5))
+        x[0, f, 0, 24:40, c - 8:c + 8] = 1.0
+    ego = torch.zeros(1, 7, 6)
+    ego[0, :2, 0] = -3.0  # frame k -> k+1 acting on points: a static point's x drops by 3 m
+    aug = BevAug(rotation=0.3, scale=1.04, flip_horizontal=True, flip_vertical=True)
+    a = torch.from_numpy(bev_aug_matrix(aug)).float()[None]
+    plain = align_past_frames(x, ego, grid)
+    augmented_x = torch.stack([warp_bev(x[:, f], a, grid) for f in range(3)], 1)
+    aligned_aug = align_past_frames(augmented_x, ego, grid, a)
+    expected = warp_bev(plain[:, 0], a, grid)
+    assert _iou(plain[0, 0], x[0, 2]) > 0.9  # the square of frame 0 lands on the present's
+    assert _iou(aligned_aug[0, 0], expected) > 0.85
+    assert _iou(aligned_aug[0, 0], augmented_x[0, 2]) > 0.85  # two bilinear resamplings of a 16 px square
+    # without the conjugation the motion acts along the wrong (augmented) axes: frame 0 misses the present
+    unconjugated = align_past_frames(augmented_x, ego, grid)
+    assert _iou(unconjugated[0, 0], augmented_x[0, 2]) < 0.05
