@@ -3,8 +3,9 @@
 Methods, all summing the same frustum points into the same cells (``[F, C, H = y, W = x]``):
 
 * ``ours``: :meth:`TransformerLSS.splat`. Inference uses the cached sparse-CSR :class:`PoolingPlan` (built once per
-  calibration, reused while it is unchanged); with gradients it takes the differentiable ``index_add_`` path
-  (geometry + voxel ranks + lift + ``index_add_`` into a dummy row).
+  calibration, reused while it is unchanged); with gradients the same plan, through its own backward (``M^T @ g`` for
+  the context, one dot product per non-zero for the depth). ``ours_new_rig`` (forward+backward only) builds the
+  plan on every call, as training does: each augmented sample has its own calibration.
 * ``cumsum``: the Lift-Splat-Shoot formulation as LSS/BEVerse run it without the CUDA kernel, written here from its
   description: geometry every call, lift (outer product depth x context), voxel indices by truncation, drop points
   outside the grid, sort by a linear cell rank, the cumulative-sum trick (cumsum over the sorted features, keep the
@@ -232,7 +233,8 @@ def run_shape(shape: PoolShape, reps: int, frames: int = 1, backward: bool = Tru
             return run
 
         fwd_bwd = {
-            "ours": fb(lambda d, c: tr.splat(d, c, cams)),  # differentiable index_add path
+            "ours": fb(lambda d, c: tr.splat(d, c, cams)),  # the cached plan, its own backward
+            "ours_new_rig": fb(lambda d, c: (tr._plans.clear(), tr.splat(d, c, cams))[1]),  # plan built per call
             "cumsum": fb(lambda d, c: lss_cumsum_pool(d, c, cams, frustum, grid)),
             "naive": fb(lambda d, c: naive_scatter_pool(d, c, cams, frustum, grid)),
         }

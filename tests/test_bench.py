@@ -37,7 +37,7 @@ def test_bench_pool_quick():
     assert res["max_abs_diff"] < 1e-5  # ours vs the float64 reference
     for shape in res["shapes"]:
         assert set(shape["forward"]) == {"ours", "cumsum", "cumsum_ranks_given", "naive"}
-        assert set(shape["forward_backward"]) == {"ours", "cumsum", "naive"}
+        assert set(shape["forward_backward"]) == {"ours", "ours_new_rig", "cumsum", "naive"}
         assert shape["plan_reused"]
         for v in shape["forward"].values():
             assert v["max_abs_diff"] < 1e-4 * max(1.0, shape["ref_max_abs"])

@@ -1,11 +1,26 @@
-"""View transformer: geometry by hand, voxel truncation quirk, sparse-CSR pooling == index_add pooling."""
+"""View transformer: geometry by hand, voxel truncation quirk, sparse-CSR pooling == an index_add oracle (values and
+gradients)."""
 import math
 
 import torch
 
 from beverse.config import DET_GRID, BEVGrid, ViewTransformerConfig
-from beverse.model.view_transformer import (CameraGeometry, TransformerLSS, bev_pool_index_add,
-                                            frustum_to_ego, voxel_ranks)
+from beverse.model.view_transformer import CameraGeometry, PoolingPlan, TransformerLSS, frustum_to_ego, voxel_ranks
+
+
+def index_add_oracle(depth, context, ranks, grid):
+    """The LSS sum pooling written the direct way (test oracle): materialise the outer product depth x context and
+    ``index_add`` every point into its cell. depth ``[F, N, D, fH, fW]``, context ``[F, N, C, fH, fW]``, ranks
+    ``[F, N, D, fH, fW]`` (-1 = outside) -> ``[F, C*nz, H, W]``."""
+    f, c = depth.shape[0], context.shape[2]
+    nx, ny, nz = grid.nx
+    vol = (depth.unsqueeze(3) * context.unsqueeze(2)).permute(0, 1, 2, 4, 5, 3).reshape(f, -1, c)
+    r = ranks.reshape(f, -1)
+    outs = []
+    for i in range(f):
+        kept = r[i] >= 0
+        outs.append(vol.new_zeros(nx * ny * nz, c).index_add(0, r[i][kept], vol[i][kept]))
+    return torch.stack(outs).view(f, nz, ny, nx, c).permute(0, 4, 1, 2, 3).reshape(f, c * nz, ny, nx)
 
 
 def _front_camera(n=1, post_scale=1.0):
@@ -44,7 +59,7 @@ def test_voxel_truncation_quirk():
     assert r[4] == 0
 
 
-def test_sparse_plan_equals_index_add():
+def _three_camera_case():
     torch.manual_seed(0)
     cfg = ViewTransformerConfig(dbound=(1.0, 30.0, 1.0), context_channels=8)
     vt = TransformerLSS(16, (64, 176), cfg)
@@ -59,8 +74,13 @@ def test_sparse_plan_equals_index_add():
                           torch.eye(3).expand(1, n, 3, 3), torch.zeros(1, n, 3))
     depth = torch.rand(1, n, 29, 4, 11).softmax(2)
     ctx = torch.randn(1, n, 8, 4, 11)
+    return vt, cams, depth, ctx
+
+
+def test_sparse_plan_equals_index_add():
+    vt, cams, depth, ctx = _three_camera_case()
     ranks = voxel_ranks(vt.geometry(cams), DET_GRID)
-    ref = bev_pool_index_add(depth.double(), ctx.double(), ranks, DET_GRID)
+    ref = index_add_oracle(depth.double(), ctx.double(), ranks, DET_GRID)
     with torch.no_grad():
         fast = vt.splat(depth, ctx, cams)
     assert fast.shape == (1, 8, 128, 128)
@@ -78,17 +98,46 @@ def test_sparse_plan_equals_index_add():
     assert vt.plan_stats == {"built": 1, "reused": 1}
 
 
-def test_index_add_path_is_differentiable():
+def test_plan_gradients_equal_the_oracle():
+    """Training pools through the same CSR plan as inference; its custom backward (M^T @ g for the context, one dot
+    product per non-zero for the depth) gives the oracle's gradients."""
+    vt, cams, depth, ctx = _three_camera_case()
+    depth, ctx = depth.double().requires_grad_(True), ctx.double().requires_grad_(True)
+    g = torch.randn(1, 8, 128, 128, dtype=torch.float64)
+    plan = vt._plan(cams.frame(0))
+    out = plan(depth[0], ctx[0])[None]
+    gd, gc = torch.autograd.grad((out * g).sum(), (depth, ctx))
+    d2, c2 = depth.detach().clone().requires_grad_(True), ctx.detach().clone().requires_grad_(True)
+    ref = index_add_oracle(d2, c2, voxel_ranks(vt.geometry(cams), DET_GRID), DET_GRID)
+    rd, rc = torch.autograd.grad((ref * g).sum(), (d2, c2))
+    assert torch.allclose(out, ref, atol=1e-12)
+    assert float(gd.abs().sum()) > 0 and float(gc.abs().sum()) > 0
+    assert torch.allclose(gd, rd, atol=1e-10) and torch.allclose(gc, rc, atol=1e-10)
+    # splat with gradients goes the same way (float32 inside, as in training)
+    d3, c3 = depth.detach().float().requires_grad_(True), ctx.detach().float().requires_grad_(True)
+    (vt.splat(d3, c3, cams) * g.float()).sum().backward()
+    assert torch.allclose(d3.grad.double(), rd, atol=1e-3) and torch.allclose(c3.grad.double(), rc, atol=1e-4)
+
+
+def test_plan_gradients_by_hand():
+    """Two cells, three points: cell 5 holds (d0, px1), (d1, px0), (d1, px1); point (d0, px2) is outside."""
     grid = BEVGrid((-4.0, 4.0, 1.0), (-4.0, 4.0, 1.0))
-    depth = torch.rand(1, 1, 2, 1, 3, requires_grad=True)
-    ctx = torch.randn(1, 1, 4, 1, 3, requires_grad=True)
-    ranks = torch.tensor([[[[[0, 5, -1]], [[5, 5, 63]]]]])
-    out = bev_pool_index_add(depth, ctx, ranks, grid)
-    assert out.shape == (1, 4, 8, 8)
-    out.sum().backward()
-    assert depth.grad is not None and ctx.grad is not None
-    # the point with rank -1 gets no gradient through the depth
-    assert depth.grad[0, 0, 0, 0, 2] == 0
-    # cell 5 holds three points
-    exp = depth[0, 0, 0, 0, 1] * ctx[0, 0, :, 0, 1] + depth[0, 0, 1, 0, 0] * ctx[0, 0, :, 0, 0] + depth[0, 0, 1, 0, 1] * ctx[0, 0, :, 0, 1]
-    assert torch.allclose(out[0, :, 0, 5], exp)
+    depth = torch.rand(1, 2, 1, 3, dtype=torch.float64, requires_grad=True)
+    ctx = torch.randn(1, 4, 1, 3, dtype=torch.float64, requires_grad=True)
+    ranks = torch.tensor([[[[0, 5, -1]], [[5, 5, 63]]]])
+    out = PoolingPlan(ranks, grid)(depth, ctx)
+    assert out.shape == (4, 8, 8)
+    d, c = depth[0, :, 0], ctx[0, :, 0]
+    exp5 = d[0, 1] * c[:, 1] + d[1, 0] * c[:, 0] + d[1, 1] * c[:, 1]
+    assert torch.allclose(out[:, 0, 5], exp5)
+    assert torch.allclose(out[:, 0, 0], d[0, 0] * c[:, 0]) and torch.allclose(out[:, 7, 7], d[1, 2] * c[:, 2])
+    w = torch.zeros(4, 8, 8, dtype=torch.float64)
+    w[:, 0, 5] = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    out.mul(w).sum().backward()
+    wv = w[:, 0, 5]
+    assert depth.grad[0, 0, 0, 2] == 0  # outside the grid
+    assert torch.allclose(depth.grad[0, 1, 0, 1], (wv * c[:, 1]).sum())
+    assert depth.grad[0, 0, 0, 0] == 0  # its cell (0) has no gradient
+    # pixel 1 reaches cell 5 through two depth bins: its context gradient is (d0 + d1) * w
+    assert torch.allclose(ctx.grad[0, :, 0, 1], (d[0, 1] + d[1, 1]) * wv)
+    assert torch.allclose(ctx.grad[0, :, 0, 0], d[1, 0] * wv)

@@ -88,32 +88,39 @@ def voxel_ranks(points: torch.Tensor, grid: BEVGrid) -> torch.Tensor:
     return torch.where(kept, rank, torch.full_like(rank, -1))
 
 
-def bev_pool_index_add(depth: torch.Tensor, context: torch.Tensor, ranks: torch.Tensor, grid: BEVGrid) -> torch.Tensor:
-    """Differentiable sum pooling (training path): lift the outer product, ``index_add_`` into cells.
+class _CellsTimesPixels(torch.autograd.Function):
+    """``out = M @ feat`` for the CSR matrix ``M [cells, pixels]`` of a :class:`PoolingPlan` with values ``vals``.
 
-    depth ``[F, N, D, fH, fW]``, context ``[F, N, C, fH, fW]``, ranks ``[F, N, D, fH, fW]`` -> ``[F, C*nz, H, W]``.
-    Out-of-grid points go to a dummy row that is dropped.
+    Backward without materialising anything of frustum size: ``d feat = M^T @ d out`` (the transposed pattern,
+    built once per plan) and ``d vals[k] = <d out[row_k], feat[col_k]>`` (one dot product per non-zero).
     """
-    f, n, d, fh, fw = depth.shape
-    c = context.shape[2]
-    nx, ny, nz = grid.nx
-    cells = nx * ny * nz
-    vol = depth.unsqueeze(3) * context.unsqueeze(2)  # [F, N, D, C, fH, fW]
-    vol = vol.permute(0, 1, 2, 4, 5, 3).reshape(f, -1, c)
-    offs = torch.arange(f, device=ranks.device).view(f, 1) * (cells + 1)
-    r = ranks.reshape(f, -1)
-    r = torch.where(r < 0, torch.full_like(r, cells), r) + offs
-    out = vol.new_zeros(f * (cells + 1), c).index_add_(0, r.reshape(-1), vol.reshape(-1, c))
-    out = out.view(f, cells + 1, c)[:, :cells].view(f, nz, ny, nx, c)
-    return out.permute(0, 4, 1, 2, 3).reshape(f, c * nz, ny, nx)
+
+    @staticmethod
+    def forward(ctx, vals: torch.Tensor, feat: torch.Tensor, plan: "PoolingPlan") -> torch.Tensor:
+        ctx.plan = plan
+        ctx.save_for_backward(vals, feat)
+        return plan.matrix(vals) @ feat
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        vals, feat = ctx.saved_tensors
+        plan: PoolingPlan = ctx.plan
+        grad_out = grad_out.contiguous()
+        grad_vals = grad_feat = None
+        if ctx.needs_input_grad[0]:
+            grad_vals = (grad_out.index_select(0, plan.row) * feat.index_select(0, plan.col)).sum(1)
+        if ctx.needs_input_grad[1]:
+            grad_feat = plan.transposed_matrix(vals) @ grad_out
+        return grad_vals, grad_feat, None
 
 
 class PoolingPlan:
-    """Precomputed (BEV cell x image pixel) sparse pattern of one camera rig (inference fast path).
+    """Precomputed (BEV cell x image pixel) sparse pattern of one camera rig: the BEV sum pooling of LSS.
 
     For fixed calibration, ``BEV[cell] = sum_pixel (sum_{d: (pixel, d) -> cell} depth[pixel, d]) * context[pixel]``:
     a CSR matrix ``[cells, N*fH*fW]`` whose values are gathered from the depth probabilities, times the context
-    ``[N*fH*fW, C]``. The outer product depth x context is never materialised.
+    ``[N*fH*fW, C]``. The outer product depth x context is never materialised, neither in the forward nor in the
+    backward (:class:`_CellsTimesPixels`), so the same plan serves inference and training.
     """
 
     def __init__(self, ranks: torch.Tensor, grid: BEVGrid):
@@ -127,19 +134,38 @@ class PoolingPlan:
         pixel = (kept // (d * hw)) * hw + kept % hw  # index into (N, fH, fW)
         pair = flat[kept] * (n * hw) + pixel
         uniq, inv = torch.unique(pair, return_inverse=True)
-        crow = torch.zeros(self.cells + 1, dtype=torch.long)
-        crow[1:] = torch.bincount(uniq // (n * hw), minlength=self.cells).cumsum(0)
+        self.row = uniq // (n * hw)  # cell of each non-zero, ascending (CSR order)
+        crow = torch.zeros(self.cells + 1, dtype=torch.long, device=ranks.device)
+        crow[1:] = torch.bincount(self.row, minlength=self.cells).cumsum(0)
         self.depth_index, self.pair_index = kept, inv
         self.crow, self.col, self.n_pairs = crow, uniq % (n * hw), uniq.numel()
         self.pixels = n * hw
+        self._transposed: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+
+    def matrix(self, vals: torch.Tensor) -> torch.Tensor:
+        """The CSR matrix ``[cells, pixels]`` with values ``vals [n_pairs]``."""
+        return torch.sparse_csr_tensor(self.crow, self.col, vals, (self.cells, self.pixels), check_invariants=False)
+
+    def transposed_matrix(self, vals: torch.Tensor) -> torch.Tensor:
+        """``matrix(vals).T`` as a CSR matrix ``[pixels, cells]`` (its pattern built on first use)."""
+        if self._transposed is None:
+            order = torch.argsort(self.col * self.cells + self.row)
+            crow = torch.zeros(self.pixels + 1, dtype=torch.long, device=self.col.device)
+            crow[1:] = torch.bincount(self.col, minlength=self.pixels).cumsum(0)
+            self._transposed = (order, crow, self.row[order])
+        order, crow, col = self._transposed
+        return torch.sparse_csr_tensor(crow, col, vals[order], (self.pixels, self.cells), check_invariants=False)
 
     def __call__(self, depth: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        """depth ``[N, D, fH, fW]``, context ``[N, C, fH, fW]`` -> BEV ``[C*nz, H, W]``."""
+        """depth ``[N, D, fH, fW]``, context ``[N, C, fH, fW]`` -> BEV ``[C*nz, H, W]`` (differentiable in both)."""
         c = context.shape[1]
-        vals = depth.new_zeros(self.n_pairs).index_add_(0, self.pair_index, depth.reshape(-1)[self.depth_index])
-        mat = torch.sparse_csr_tensor(self.crow, self.col, vals, (self.cells, self.pixels), check_invariants=False)
+        vals = depth.new_zeros(self.n_pairs).index_add(0, self.pair_index, depth.reshape(-1)[self.depth_index])
         feat = context.permute(0, 2, 3, 1).reshape(-1, c)
-        out = (mat @ feat).view(*self.grid.nx[::-1], c)  # [nz, ny, nx, C]
+        if vals.requires_grad or feat.requires_grad:
+            out = _CellsTimesPixels.apply(vals, feat, self)
+        else:
+            out = self.matrix(vals) @ feat
+        out = out.view(*self.grid.nx[::-1], c)  # [nz, ny, nx, C]
         return out.permute(3, 0, 1, 2).reshape(c * self.grid.nx[2], self.grid.nx[1], self.grid.nx[0])
 
 
@@ -185,9 +211,11 @@ class TransformerLSS(nn.Module):
         key = cams.fingerprint() + repr(self.grid) + repr(tuple(self.frustum.shape))
         plan = self._plans.get(key)
         if plan is None:
-            ranks = voxel_ranks(self.geometry(CameraGeometry(*(t.unsqueeze(0) for t in (
-                cams.rots, cams.trans, cams.intrins, cams.post_rots, cams.post_trans))))[0], self.grid)
-            plan = PoolingPlan(ranks, self.grid)
+            # normal (not inference-mode) tensors: a plan cached by the studio may later serve a gradient pass
+            with torch.inference_mode(False), torch.no_grad():
+                ranks = voxel_ranks(self.geometry(CameraGeometry(*(t.unsqueeze(0) for t in (
+                    cams.rots, cams.trans, cams.intrins, cams.post_rots, cams.post_trans))))[0], self.grid)
+                plan = PoolingPlan(ranks, self.grid)
             self._plans[key] = plan
             self.plan_stats["built"] += 1
             while len(self._plans) > self._plan_cache:
@@ -201,15 +229,15 @@ class TransformerLSS(nn.Module):
         """Pool lifted features into BEV.
 
         depth ``[F, N, D, fH, fW]``, context ``[F, N, C, fH, fW]``, cams with leading dims ``[F, N]``
-        -> ``[F, C, H, W]`` in each frame's ego frame. Uses the cached sparse plan when no gradient is needed,
-        the differentiable ``index_add_`` path otherwise; both sum the same points. The pooling always runs in
+        -> ``[F, C, H, W]`` in each frame's ego frame, through one :class:`PoolingPlan` per frame (cached by
+        calibration; differentiable, so training and inference run the same pooling). The pooling always runs in
         float32 (under bf16 / fp16 autocast the inputs are cast up and autocast is off inside: the sparse-CSR matmul
         has no bf16 kernel, and sums of thousands of points need the mantissa); the output is float32.
         """
         kind = depth.device.type
+        if kind == "meta":  # shapes only (the plan's sparsity pattern depends on the calibration's values)
+            nx, ny, nz = self.grid.nx
+            return context.new_empty(depth.shape[0], context.shape[2] * nz, ny, nx, dtype=torch.float32)
         with torch.autocast(kind, enabled=False) if kind in ("cpu", "cuda") else contextlib.nullcontext():
             depth, context = depth.float(), context.float()
-            if torch.is_grad_enabled() and (depth.requires_grad or context.requires_grad):
-                ranks = voxel_ranks(self.geometry(cams), self.grid)
-                return bev_pool_index_add(depth, context, ranks, self.grid)
             return torch.stack([self._plan(cams.frame(i))(depth[i], context[i]) for i in range(depth.shape[0])])
