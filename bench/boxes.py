@@ -9,6 +9,9 @@ uses, and both are counted above ``--score`` (the studio's default threshold 0.3
 Velocities (the "velocity [0, 0] for every box" defect): every GT box moving faster than ``MOVING_MPS`` is matched to
 the highest-scored shown (de-duplicated) box of its class whose centre is within ``MATCH_M``; the result gives the
 GT and predicted speeds of those pairs (median) and the share of them predicted as moving.
+
+Boxes on the ego car (the "bus on the ego" defect): shown boxes whose BEV footprint overlaps the ego car the viewers
+draw (:mod:`viewers.ego_car`: 4.6 x 1.9 m, rear 1.0 m behind the ego origin), raw and de-duplicated, per keyframe.
 """
 from __future__ import annotations
 
@@ -50,6 +53,25 @@ def velocity_pairs(pred: Any, gt: Any, score: float) -> list[tuple[float, float,
             out.append((float(np.linalg.norm(gt.velocity[i])), float(np.linalg.norm(pred.velocity[j])),
                         int(gt.labels[i])))
     return out
+
+
+def ego_footprint() -> np.ndarray:
+    """The drawn ego car as a BEV box ``[5]`` (x, y, x_size, y_size, yaw) in the ego frame."""
+    from viewers.ego_car import LENGTH, REAR_OVERHANG, WIDTH
+    return np.array([LENGTH / 2 - REAR_OVERHANG, 0.0, LENGTH, WIDTH, 0.0])
+
+
+def on_ego(boxes: Any, score: float) -> int:
+    """How many boxes of ``boxes`` (:class:`viewers.frame.Boxes`) scored >= ``score`` overlap :func:`ego_footprint`."""
+    import torch
+
+    from beverse.postprocess.detection import rotated_iou_pairs
+    keep = boxes.scores >= score
+    if not keep.any():
+        return 0
+    bev = np.concatenate([boxes.centers[keep, :2], boxes.sizes[keep, :2], boxes.yaw[keep, None]], 1)
+    ego = np.broadcast_to(ego_footprint(), bev.shape)
+    return int((rotated_iou_pairs(torch.as_tensor(bev), torch.as_tensor(ego)) > 0).sum())
 
 
 def _velocities(pairs: list[tuple[float, float, int]], by_class: bool = True) -> dict[str, Any]:
@@ -100,13 +122,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                      b.yaw[:, None], b.velocity], 1)
             deduped = dedupe_for_display(Detections(torch.as_tensor(boxes9), torch.as_tensor(b.scores),
                                                     torch.as_tensor(b.labels)), on)
+            shown = Boxes.from_bottom_boxes(deduped.boxes.numpy(), deduped.labels.numpy(), deduped.scores.numpy())
             if f.gt_boxes is not None:
-                d9 = deduped.boxes.numpy()
-                pairs += velocity_pairs(Boxes.from_bottom_boxes(d9, deduped.labels.numpy(), deduped.scores.numpy()),
-                                        f.gt_boxes, args.score)
+                pairs += velocity_pairs(shown, f.gt_boxes, args.score)
             rows.append({"keyframe": f.index_in_scene, "raw": int((b.scores >= args.score).sum()),
                          "deduplicated": int((deduped.scores >= args.score).sum()),
-                         "gt": None if f.gt_boxes is None else len(f.gt_boxes)})
+                         "gt": None if f.gt_boxes is None else len(f.gt_boxes),
+                         "raw_on_ego": on_ego(b, args.score), "deduplicated_on_ego": on_ego(shown, args.score)})
     finally:
         pipe.close()
     res: dict[str, Any] = {
@@ -114,6 +136,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "scene": scene.name, "score": args.score, "keyframes": rows,
         "raw": _jumps([r["raw"] for r in rows]), "deduplicated": _jumps([r["deduplicated"] for r in rows]),
         "velocity": _velocities(pairs), "machine": machine(),
+        "on_ego": {k: sum(r[f"{k}_on_ego"] for r in rows) for k in ("raw", "deduplicated")},
     }
     if all(r["gt"] is not None for r in rows):
         res["gt"] = _jumps([r["gt"] for r in rows])
@@ -126,7 +149,9 @@ def render(r: dict[str, Any]) -> str:
     weights = r["checkpoint"] or "random weights (no checkpoint given or found)"
     return (f"bench boxes: {r['config']} ({weights}) on {r['scene']}, {len(r['keyframes'])} keyframes, "
             f"score >= {r['score']}\n"
-            + table(["boxes", "mean per keyframe", "largest jump", "median jump"], rows) + "\n" + _render_velocity(r))
+            + table(["boxes", "mean per keyframe", "largest jump", "median jump"], rows) + "\n"
+            + f"boxes on the ego car, all keyframes: {r['on_ego']['raw']} raw, {r['on_ego']['deduplicated']} "
+            "de-duplicated\n" + _render_velocity(r))
 
 
 def _render_velocity(r: dict[str, Any]) -> str:

@@ -184,6 +184,9 @@ def test_bench_boxes_quick():
         assert 0 <= row["deduplicated"] <= row["raw"] and row["gt"] > 0
     raw = [r["raw"] for r in res["keyframes"]]
     assert res["raw"]["max_jump"] == abs(raw[1] - raw[0]) and res["raw"]["mean"] == pytest.approx(sum(raw) / 2)
+    for kind in ("raw", "deduplicated"):
+        assert res["on_ego"][kind] == sum(r[f"{kind}_on_ego"] for r in res["keyframes"])
+    assert all(0 <= r["deduplicated_on_ego"] <= r["deduplicated"] for r in res["keyframes"])
     v = res["velocity"]
     assert v["matched_moving"] >= 0
     if v["matched_moving"]:
@@ -207,3 +210,22 @@ def test_velocity_pairs_match_moving_gt_to_the_best_shown_box_of_its_class():
                  [0, 0, 0, 0, 8, 0], [0.5, 0.9, 0.9, 0.9, 0.4, 0.2])
     assert velocity_pairs(pred, gt, 0.3) == [(5.0, 10.0, 0), (2.0, 1.5, 8)]
     assert velocity_pairs(pred, gt, 0.45) == [(5.0, 10.0, 0)]  # the pedestrian's box is below the threshold
+
+
+def test_on_ego_counts_the_boxes_over_the_drawn_ego_car():
+    """The drawn car spans x in [-1.0, 3.6] m, y in [-0.95, 0.95] m (viewers.ego_car)."""
+    from bench.boxes import ego_footprint, on_ego
+    from viewers.frame import Boxes
+
+    assert np.allclose(ego_footprint(), [1.3, 0.0, 4.6, 1.9, 0.0])
+    rows = [(0, 0, 4, 2, 0.0),       # on the car
+            (5.5, 0, 4, 2, 0.0),     # 3.5 m ahead of the origin: rear edge 3.5 < 3.6, touches the bonnet
+            (6.0, 0, 4, 2, 0.0),     # rear edge at 4.0: clear
+            (1.3, 2.0, 11, 2.5, 0.0),  # a bus alongside: its near edge at y = 0.75 < 0.95, overlaps
+            (1.3, 3.0, 11, 2.5, 0.0),  # the next lane: near edge 1.75, clear
+            (1.3, 3.0, 11, 2.5, 0.6)]  # the same bus turned by 0.6 rad reaches across
+    b9 = np.array([[x, y, 0, lx, ly, 1.5, yaw, 0, 0] for x, y, lx, ly, yaw in rows], float)
+    boxes = Boxes.from_bottom_boxes(b9, np.zeros(len(rows), np.int64), np.array([0.9, 0.9, 0.9, 0.9, 0.9, 0.2]))
+    assert on_ego(boxes, 0.3) == 3
+    assert on_ego(boxes, 0.1) == 4
+    assert on_ego(boxes, 0.95) == 0
