@@ -232,9 +232,13 @@ def run_shape(shape: PoolShape, reps: int, frames: int = 1, backward: bool = Tru
                 return out.detach(), d.grad, c.grad
             return run
 
+        def splat_new_rig(d: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+            tr._plans.clear()  # as in augmented training: every sample brings its own calibration
+            return tr.splat(d, c, cams)
+
         fwd_bwd = {
             "ours": fb(lambda d, c: tr.splat(d, c, cams)),  # the cached plan, its own backward
-            "ours_new_rig": fb(lambda d, c: (tr._plans.clear(), tr.splat(d, c, cams))[1]),  # plan built per call
+            "ours_new_rig": fb(splat_new_rig),  # the plan built on every call
             "cumsum": fb(lambda d, c: lss_cumsum_pool(d, c, cams, frustum, grid)),
             "naive": fb(lambda d, c: naive_scatter_pool(d, c, cams, frustum, grid)),
         }
