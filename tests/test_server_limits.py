@@ -80,16 +80,21 @@ def test_the_model_queue_is_bounded(served, tokens):
 
 
 def test_cached_answers_never_wait_behind_model_work(served, tokens):
+    """A cached predict and a cached PNG answer while two uncached predicts hold the model: the cached ones go in
+    while the model queue is observed non-empty and come back before it has drained. On a fast CPU (bf16 on AMX)
+    an uncached nano predict takes ~0.1 s, so the overlap is observed by polling, not assumed after a fixed sleep,
+    and a try whose busy work ended before the cached answers came back is repeated with other uncached samples."""
     cached = tokens[2]
     assert httpx.post(f"{served.url}/api/samples/{cached}/predict", json={}, timeout=300).status_code == 200
     assert httpx.get(f"{served.url}/api/samples/{cached}/bev/map_pred.png", timeout=300).status_code == 200
-    _wait_idle(served)
 
-    async def scenario() -> tuple[float, float, list]:
+    async def scenario(busy_tokens: list[str]) -> tuple[bool, float, float, list]:
         async with httpx.AsyncClient(base_url=served.url, timeout=600) as c:
-            busy = [asyncio.ensure_future(c.post(f"/api/samples/{t}/predict", json={})) for t in tokens[80:82]]
-            await asyncio.sleep(0.5)  # both admitted: the worker is busy for seconds
-            assert _queue(served)["pending"] >= 1
+            busy = [asyncio.ensure_future(c.post(f"/api/samples/{t}/predict", json={})) for t in busy_tokens]
+            t0 = time.monotonic()
+            while (await c.get("/api/health")).json()["queue"]["pending"] == 0:
+                assert time.monotonic() - t0 < 60 and not all(f.done() for f in busy), "the busy work never queued"
+                await asyncio.sleep(0.005)
             t0 = time.monotonic()
             r = await c.post(f"/api/samples/{cached}/predict", json={})
             t_predict = time.monotonic() - t0
@@ -98,12 +103,20 @@ def test_cached_answers_never_wait_behind_model_work(served, tokens):
             png = await c.get(f"/api/samples/{cached}/bev/map_pred.png")
             t_png = time.monotonic() - t0
             assert png.status_code == 200
-            return t_predict, t_png, await asyncio.gather(*busy)
+            overlapped = (await c.get("/api/health")).json()["queue"]["pending"] > 0
+            return overlapped, t_predict, t_png, await asyncio.gather(*busy)
 
-    t_predict, t_png, busy = asyncio.run(scenario())
-    assert all(r.status_code == 200 for r in busy)
-    print(f"\ncached predict {t_predict * 1e3:.0f} ms, cached PNG {t_png * 1e3:.0f} ms while the model was busy")
-    assert t_predict < 1.0 and t_png < 2.0, (t_predict, t_png)
+    # pairs of uncached samples from two different scenes (no shared past frames): each try is cold work
+    for attempt, (a, b) in enumerate([(80, 120), (84, 124), (88, 128), (92, 132), (96, 136)]):
+        _wait_idle(served)
+        overlapped, t_predict, t_png, busy = asyncio.run(scenario([tokens[a], tokens[b]]))
+        assert all(r.status_code == 200 for r in busy)
+        print(f"\ntry {attempt}: cached predict {t_predict * 1e3:.0f} ms, cached PNG {t_png * 1e3:.0f} ms, "
+              f"model still busy afterwards: {overlapped}")
+        assert t_predict < 1.0 and t_png < 2.0, (t_predict, t_png)
+        if overlapped:
+            break
+    assert overlapped, "the busy work always ended before the cached answers came back: nothing was shown"
 
 
 def test_abandoned_predicts_are_cancelled(served, tokens):
