@@ -35,3 +35,17 @@ def test_map_cells_project_onto_the_ground():
     img = draw_map_points(np.zeros((100, 200, 3), np.uint8), idx, grid, C2E, K)
     v, u = np.nonzero(img.sum(-1))
     assert len(u) == 1 and u[0] == int(100 - 50 / 9.5) and v[0] == int(50 + 150 / 9.5)
+
+
+def test_the_predict_figure_runs_on_a_whole_forward(tmp_path):
+    """`python -m viewers.figures predict` (the README's prediction picture) on sample_data: a 3-frame nano
+    forward's depth is [1, S, N, D, fH, fW] and the figure draws the present frame (it used to fail reshaping all
+    S frames into one)."""
+    import cv2
+
+    from viewers.figures import main
+
+    out = tmp_path / "prediction.png"
+    assert main(["predict", "--config", "nano", "--index", "3", "--out", str(out)]) == 0
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[0] > 200 and img.shape[1] > 400 and img.std() > 10

@@ -130,17 +130,19 @@ def _hstack(parts: list[np.ndarray]) -> np.ndarray:
 
 def prediction_figure(frame: StudioFrame, item: Mapping[str, Any], score_threshold: float = 0.3,
                       future_step: int | None = None) -> np.ndarray:
-    """Cameras with predicted (class colours) and GT (white) boxes; BEV map prediction vs GT; motion instances
-    with future trajectories."""
+    """Cameras with predicted boxes (solid, class colours) and GT boxes (dashed, the lighter class colour), drawn as
+    the studio and ``beverse export-video`` draw them; BEV map prediction vs GT; motion instances with future
+    trajectories; the legends of all of it in a strip below."""
+    from viewers import legend as lg
     from viewers.frame import BevLayer
+    from viewers.video import draw_camera_boxes
 
     keep = frame.pred_boxes.scores >= score_threshold
     pred = Boxes(*(getattr(frame.pred_boxes, f)[keep] for f in ("centers", "sizes", "yaw", "velocity", "labels", "scores")))
     gt = frame.gt_boxes or Boxes.empty()
     panels = []
     for cam in frame.cameras:
-        img = draw_boxes(cam.image, gt, cam.cam_to_ego, cam.intrinsic, colour=(255, 255, 255), thickness=1)
-        panels.append(_label(draw_boxes(img, pred, cam.cam_to_ego, cam.intrinsic), cam.name))
+        panels.append(_label(draw_camera_boxes(cam.image, cam.cam_to_ego, cam.intrinsic, pred, gt), cam.name))
     cams = _camera_grid(panels)
     h = cams.shape[0]
     tiles = []
@@ -161,7 +163,17 @@ def prediction_figure(frame: StudioFrame, item: Mapping[str, Any], score_thresho
             cv2.polylines(img, [pts], False, (0, 0, 0), 1, cv2.LINE_AA)
             cv2.circle(img, tuple(int(v) for v in pts[-1]), 1, (255, 0, 0), -1)
         tiles.append(_label(_fit(bev_layers.forward_up(img), h), "motion + trajectories"))
-    return _hstack([cams] + tiles)
+    top = _hstack([cams] + tiles)
+    keys = ["pred_boxes", "gt_boxes"] + [k.value for k in (BevLayer.MAP_PRED, BevLayer.MOTION_INSTANCES)
+                                         if k in frame.bev]
+    legends = [lg.legend_for(k) for k in keys]
+    if BevLayer.MOTION_INSTANCES in frame.bev:
+        legends.append(lg.Legend("trajectories", "future trajectories", (lg.Swatch("path", (0, 0, 0), "solid"),
+                                 lg.Swatch("last future step", (255, 0, 0), "fill")),
+                                 note="instance centres over the future frames"))
+    sheet, _ = lg.legend_sheet(legends, top.shape[1], column_width=300)
+    gap = np.full((PANEL_GAP, top.shape[1], 3), 255, np.uint8)
+    return np.concatenate([top, gap, sheet], 0)
 
 
 def _dataset(args: argparse.Namespace, config_name: str):

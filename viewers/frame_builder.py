@@ -304,8 +304,9 @@ def compose_frame(part: CameraPart, layers: Mapping[str, TaskLayer], timings: Ma
 
 def build_frame(model: BEVerse, item: Mapping[str, Any], out: StageOutputs, context: SampleContext = SampleContext(),
                 options: FrameOptions = FrameOptions(), random_weights: bool = False) -> StudioFrame:
-    """Everything the viewers draw for one keyframe at once (see the module docstring for the inputs)."""
-    part = camera_part(model, item, out.depth, out.bev_frames, context, options, random_weights)
+    """Everything the viewers draw for one keyframe at once (see the module docstring for the inputs); ``out`` is
+    a whole forward's outputs: depth ``[1, S, N, D, fH, fW]`` of which the present (last) frame is drawn."""
+    part = camera_part(model, item, out.depth[:, -1], out.bev_frames, context, options, random_weights)
     layers = {task: task_layer(model, task, output, out.grids[task], item, options.display_dedup)
               for task, output in out.outputs.items()}
     return compose_frame(part, layers, out.timings)
