@@ -71,7 +71,7 @@ def on_ego(boxes: Any, score: float) -> int:
         return 0
     bev = np.concatenate([boxes.centers[keep, :2], boxes.sizes[keep, :2], boxes.yaw[keep, None]], 1)
     ego = np.broadcast_to(ego_footprint(), bev.shape)
-    return int((rotated_iou_pairs(torch.as_tensor(bev), torch.as_tensor(ego)) > 0).sum())
+    return int((rotated_iou_pairs(torch.tensor(bev), torch.tensor(ego)) > 0).sum())
 
 
 def _velocities(pairs: list[tuple[float, float, int]], by_class: bool = True) -> dict[str, Any]:
