@@ -93,7 +93,9 @@ def test_cached_answers_never_wait_behind_model_work(served, tokens):
             busy = [asyncio.ensure_future(c.post(f"/api/samples/{t}/predict", json={})) for t in busy_tokens]
             t0 = time.monotonic()
             while (await c.get("/api/health")).json()["queue"]["pending"] == 0:
-                assert time.monotonic() - t0 < 60 and not all(f.done() for f in busy), "the busy work never queued"
+                assert time.monotonic() - t0 < 60, "the busy work never queued"
+                if all(f.done() for f in busy):  # done before it was seen: this try shows nothing
+                    return False, 0.0, 0.0, await asyncio.gather(*busy)
                 await asyncio.sleep(0.005)
             t0 = time.monotonic()
             r = await c.post(f"/api/samples/{cached}/predict", json={})
