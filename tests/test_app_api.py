@@ -262,7 +262,7 @@ def test_event_loop_stays_free_while_the_model_runs(client, server):
     t0 = time.monotonic()
     while server.studio.worker.calls == calls and time.monotonic() - t0 < 30:
         time.sleep(0.01)
-    time.sleep(0.2)
+    # no extra wait: on a fast CPU (bf16 on AMX) the whole predict can take ~0.1 s
     with httpx.Client(base_url=server.url, timeout=30) as other:
         assert other.get("/api/health").status_code == 200
         answered_while_busy = not done.is_set()
