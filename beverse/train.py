@@ -119,6 +119,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --init-from: give the modules whose names match this glob (repeatable) their "
                              "from-scratch initialisation, e.g. 'pts_bbox_head.task_decoders.3dod.task_heads.*.vel' "
                              "(a training aid, not in the paper: revives a sub-head whose ReLUs died)")
+    parser.add_argument("--train-only", action="append", default=[], metavar="PATTERN",
+                        help="train only the modules whose names match this glob (repeatable); every other parameter "
+                             "is frozen and every other module runs in eval mode (BN statistics kept), e.g. "
+                             "'pts_bbox_head.task_decoders.3dod.task_heads.*.vel' to re-fit the velocity sub-heads on "
+                             "a trained model's features (a training aid, not in the paper)")
     parser.add_argument("--swin-imagenet", type=cli_args.existing_file, default=None,
                         help="ImageNet backbone weights (official Swin release, or torchvision ResNet), non-strict")
     parser.add_argument("--cbgs", action="store_true", help="CBGS class-balanced resampling of the train set")
@@ -361,14 +366,7 @@ def reinit_modules(model: BEVerse, patterns: Sequence[str], seed: int = 0) -> li
     """Give every module of ``model`` whose qualified name matches one of the ``fnmatch`` ``patterns`` (and all of its
     children) the parameters and buffers a from-scratch ``BEVerse(model.cfg)`` built under ``seed`` has (priors of
     :func:`apply_prior_init` included). Returns the matched module names; ``ValueError`` if a pattern matches none."""
-    names = [n for n, _ in model.named_modules() if n]
-    matched: list[str] = []
-    for pat in patterns:
-        hits = [n for n in names if fnmatch.fnmatchcase(n, pat)]
-        if not hits:
-            raise ValueError(f"--reinit {pat!r} matches no module of {model.cfg.name} "
-                             f"(module names look like {names[len(names) // 2]!r})")
-        matched += [n for n in hits if n not in matched]
+    matched = match_modules(model, patterns, "--reinit")
     fresh_state = fresh_model(model.cfg, seed).state_dict()
     own = model.state_dict()
     with torch.no_grad():
@@ -376,6 +374,45 @@ def reinit_modules(model: BEVerse, patterns: Sequence[str], seed: int = 0) -> li
             if any(key.startswith(n + ".") for n in matched):
                 value.copy_(fresh_state[key].to(value.device, value.dtype))
     return matched
+
+
+def match_modules(model: nn.Module, patterns: Sequence[str], flag: str) -> list[str]:
+    """Qualified names of the modules of ``model`` matching any ``fnmatch`` pattern, in pattern order;
+    ``ValueError`` naming ``flag`` when a pattern matches none."""
+    names = [n for n, _ in model.named_modules() if n]
+    matched: list[str] = []
+    for pat in patterns:
+        hits = [n for n in names if fnmatch.fnmatchcase(n, pat)]
+        if not hits:
+            raise ValueError(f"{flag} {pat!r} matches no module of {getattr(getattr(model, 'cfg', None), 'name', 'the model')} "
+                             f"(module names look like {names[len(names) // 2]!r})")
+        matched += [n for n in hits if n not in matched]
+    return matched
+
+
+def freeze_except(model: nn.Module, patterns: Sequence[str]) -> list[nn.Module]:
+    """Freeze every parameter of ``model`` outside the modules matching ``patterns`` (``requires_grad`` False) and
+    return the matching modules; :func:`set_train_mode` then keeps the rest in eval mode."""
+    names = match_modules(model, patterns, "--train-only")
+    modules = dict(model.named_modules())
+    keep = [modules[n] for n in names if not any(n.startswith(o + ".") for o in names if o != n)]
+    trainable = {id(p) for m in keep for p in m.parameters()}
+    if not trainable:
+        raise ValueError(f"--train-only {list(patterns)} matches modules without parameters")
+    for p in model.parameters():
+        p.requires_grad_(id(p) in trainable)
+    return keep
+
+
+def set_train_mode(model: nn.Module, trainable: Sequence[nn.Module]) -> None:
+    """``model.train()``, or with ``--train-only`` (``trainable`` not empty): eval mode everywhere except the
+    trainable modules, so frozen batch norms keep their statistics and the features are the inference ones."""
+    if not trainable:
+        model.train()
+        return
+    model.eval()
+    for m in trainable:
+        m.train()
 
 
 def load_imagenet_backbone(model: BEVerse, path: str | os.PathLike) -> tuple[list[str], list[str]]:
@@ -498,6 +535,11 @@ class Trainer:
         module.past_frames_grad = not getattr(args, "no_past_grad", False)
         if not getattr(args, "contiguous_weights", False):
             channels_last_weights(module)
+        self.trainable: list[nn.Module] = []
+        if getattr(args, "train_only", None):
+            self.trainable = freeze_except(module, args.train_only)
+            n = sum(p.numel() for p in module.parameters() if p.requires_grad)
+            self._print(f"training only {len(self.trainable)} modules ({n:,} parameters); the rest is frozen")
         self.module: BEVerse = module
         self.model: nn.Module = module
         if self.info.distributed:
@@ -569,7 +611,7 @@ class Trainer:
     # ---- one step -------------------------------------------------------------------------------------------
     def train_step(self, batch: Mapping[str, Any]) -> dict[str, float]:
         """Forward, backward, clip, optimizer step at ``self.iteration``; returns the logged values."""
-        self.model.train()
+        set_train_mode(self.model, self.trainable)
         self.scheduler.step(self.iteration)
         total, scaled = forward_losses(self.model, self.cfg, batch, self.info.device,
                                        getattr(self.args, "depth_weight", 0.0), self.precision)

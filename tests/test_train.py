@@ -350,6 +350,34 @@ def test_init_from_weights_starts_a_new_schedule(tmp_path):
         _args(tmp_path / "c", "--init-from", str(weights), "--resume", str(weights))
 
 
+def test_train_only_changes_the_matched_modules_and_nothing_else(tmp_path):
+    """``--train-only`` (the velocity re-fit): after real steps only the matched sub-heads' parameters and BN
+    statistics differ from the loaded weights; every frozen tensor, BN running statistics included, is unchanged,
+    and the optimizer holds only the trainable parameters."""
+    from beverse.checkpoint import export_weights
+
+    cfg = toy_config()
+    ds = FakeBEVDataset(cfg, n=2)
+    train(cfg, _args(tmp_path / "a", "--max-iters", "2"), dataset=ds, collate_fn=fake_collate)
+    weights = tmp_path / "w.pth"
+    export_weights(tmp_path / "a" / "latest.pth", weights, half=False)
+    pattern = "pts_bbox_head.task_decoders.3dod.task_heads.*.vel"
+    args = _args(tmp_path / "b", "--max-iters", "3", "--init-from", str(weights), "--train-only", pattern)
+    trainer = Trainer(cfg, args, dataset=ds, collate_fn=fake_collate)
+    n_vel = sum(p.numel() for n, p in trainer.module.named_parameters() if ".vel." in n and "3dod.task_heads." in n)
+    assert sum(p.numel() for g in trainer.optimizer.param_groups for p in g["params"]) == n_vel > 0
+    train(cfg, args, dataset=ds, collate_fn=fake_collate)
+    before = _checkpoint(weights)["state_dict"]
+    after = _checkpoint(tmp_path / "b" / "latest.pth")["state_dict"]
+    changed = {k for k in before if not torch.equal(before[k], after[k].to(before[k].dtype))}
+    assert changed, "nothing was trained"
+    assert all(".vel." in k and "3dod.task_heads." in k for k in changed), sorted(changed)[:5]
+    assert any(k.endswith("running_mean") for k in before if ".vel." not in k)  # frozen BN stats were compared
+    with pytest.raises(ValueError, match="--train-only 'no.such' matches no module"):
+        Trainer(cfg, _args(tmp_path / "c", "--max-iters", "2", "--train-only", "no.such"), dataset=ds,
+                collate_fn=fake_collate)
+
+
 def test_reinit_gives_matched_modules_their_from_scratch_init(tmp_path):
     from beverse.checkpoint import export_weights
     from beverse.model.beverse import BEVerse
