@@ -350,10 +350,11 @@ def test_init_from_weights_starts_a_new_schedule(tmp_path):
         _args(tmp_path / "c", "--init-from", str(weights), "--resume", str(weights))
 
 
-def test_train_only_changes_the_matched_modules_and_nothing_else(tmp_path):
-    """``--train-only`` (the velocity re-fit): after real steps only the matched sub-heads' parameters and BN
-    statistics differ from the loaded weights; every frozen tensor, BN running statistics included, is unchanged,
-    and the optimizer holds only the trainable parameters."""
+VEL_HEADS = "pts_bbox_head.task_decoders.3dod.task_heads.*.vel"
+
+
+def _trained_toy_weights(tmp_path: Path):
+    """(toy config, its 2-item fake dataset, fp32 weights after 2 training iterations) for fine-tuning tests."""
     from beverse.checkpoint import export_weights
 
     cfg = toy_config()
@@ -361,7 +362,15 @@ def test_train_only_changes_the_matched_modules_and_nothing_else(tmp_path):
     train(cfg, _args(tmp_path / "a", "--max-iters", "2"), dataset=ds, collate_fn=fake_collate)
     weights = tmp_path / "w.pth"
     export_weights(tmp_path / "a" / "latest.pth", weights, half=False)
-    pattern = "pts_bbox_head.task_decoders.3dod.task_heads.*.vel"
+    return cfg, ds, weights
+
+
+def test_train_only_changes_the_matched_modules_and_nothing_else(tmp_path):
+    """``--train-only`` (the velocity re-fit): after real steps only the matched sub-heads' parameters and BN
+    statistics differ from the loaded weights; every frozen tensor, BN running statistics included, is unchanged,
+    and the optimizer holds only the trainable parameters."""
+    cfg, ds, weights = _trained_toy_weights(tmp_path)
+    pattern = VEL_HEADS
     args = _args(tmp_path / "b", "--max-iters", "3", "--init-from", str(weights), "--train-only", pattern)
     trainer = Trainer(cfg, args, dataset=ds, collate_fn=fake_collate)
     n_vel = sum(p.numel() for n, p in trainer.module.named_parameters() if ".vel." in n and "3dod.task_heads." in n)
@@ -379,17 +388,12 @@ def test_train_only_changes_the_matched_modules_and_nothing_else(tmp_path):
 
 
 def test_reinit_gives_matched_modules_their_from_scratch_init(tmp_path):
-    from beverse.checkpoint import export_weights
     from beverse.model.beverse import BEVerse
     from beverse.model.init import apply_prior_init
     from beverse.train import reinit_modules
 
-    cfg = toy_config()
-    ds = FakeBEVDataset(cfg, n=2)
-    train(cfg, _args(tmp_path / "a", "--max-iters", "2"), dataset=ds, collate_fn=fake_collate)
-    weights = tmp_path / "w.pth"
-    export_weights(tmp_path / "a" / "latest.pth", weights, half=False)
-    pattern = "pts_bbox_head.task_decoders.3dod.task_heads.*.vel"
+    cfg, ds, weights = _trained_toy_weights(tmp_path)
+    pattern = VEL_HEADS
     tuned = Trainer(cfg, _args(tmp_path / "b", "--max-iters", "2", "--init-from", str(weights), "--reinit", pattern,
                                "--seed", "3"), dataset=ds, collate_fn=fake_collate)
     torch.manual_seed(3)
