@@ -376,7 +376,7 @@ def reinit_modules(model: BEVerse, patterns: Sequence[str], seed: int = 0) -> li
     return matched
 
 
-def match_modules(model: nn.Module, patterns: Sequence[str], flag: str) -> list[str]:
+def match_modules(model: BEVerse, patterns: Sequence[str], flag: str) -> list[str]:
     """Qualified names of the modules of ``model`` matching any ``fnmatch`` pattern, in pattern order;
     ``ValueError`` naming ``flag`` when a pattern matches none."""
     names = [n for n, _ in model.named_modules() if n]
@@ -384,13 +384,13 @@ def match_modules(model: nn.Module, patterns: Sequence[str], flag: str) -> list[
     for pat in patterns:
         hits = [n for n in names if fnmatch.fnmatchcase(n, pat)]
         if not hits:
-            raise ValueError(f"{flag} {pat!r} matches no module of {getattr(getattr(model, 'cfg', None), 'name', 'the model')} "
+            raise ValueError(f"{flag} {pat!r} matches no module of {model.cfg.name} "
                              f"(module names look like {names[len(names) // 2]!r})")
         matched += [n for n in hits if n not in matched]
     return matched
 
 
-def freeze_except(model: nn.Module, patterns: Sequence[str]) -> list[nn.Module]:
+def freeze_except(model: BEVerse, patterns: Sequence[str]) -> list[nn.Module]:
     """Freeze every parameter of ``model`` outside the modules matching ``patterns`` (``requires_grad`` False) and
     return the matching modules; :func:`set_train_mode` then keeps the rest in eval mode."""
     names = match_modules(model, patterns, "--train-only")

@@ -370,8 +370,7 @@ def test_train_only_changes_the_matched_modules_and_nothing_else(tmp_path):
     statistics differ from the loaded weights; every frozen tensor, BN running statistics included, is unchanged,
     and the optimizer holds only the trainable parameters."""
     cfg, ds, weights = _trained_toy_weights(tmp_path)
-    pattern = VEL_HEADS
-    args = _args(tmp_path / "b", "--max-iters", "3", "--init-from", str(weights), "--train-only", pattern)
+    args = _args(tmp_path / "b", "--max-iters", "3", "--init-from", str(weights), "--train-only", VEL_HEADS)
     trainer = Trainer(cfg, args, dataset=ds, collate_fn=fake_collate)
     n_vel = sum(p.numel() for n, p in trainer.module.named_parameters() if ".vel." in n and "3dod.task_heads." in n)
     assert sum(p.numel() for g in trainer.optimizer.param_groups for p in g["params"]) == n_vel > 0
