@@ -2,7 +2,8 @@
 import numpy as np
 
 from beverse.config import BEVGrid
-from viewers.figures import draw_boxes, draw_map_points
+from viewers.camera_panels import draw_boxes
+from viewers.figures import draw_map_points
 from viewers.frame import Boxes
 
 # camera 1.5 m above the ego origin looking along +x; optical z -> ego x, optical x -> ego -y, optical y -> ego -z
@@ -16,7 +17,7 @@ def test_box_wireframe_projects_to_hand_computed_pixels():
     # 2 m cube centred 10 m ahead, 1 m above ground: corners at x = 9/11, y = +-1, z = 0/2
     boxes = Boxes(np.array([[10.0, 0, 1.0]], np.float32), np.full((1, 3), 2.0, np.float32), np.zeros(1, np.float32),
                   np.zeros((1, 2), np.float32), np.zeros(1, np.int64), np.ones(1, np.float32))
-    img = draw_boxes(np.zeros((100, 200, 3), np.uint8), boxes, C2E, K, colour=(255, 0, 0), thickness=1)
+    img = draw_boxes(np.zeros((100, 200, 3), np.uint8), boxes, C2E, K, color=(255, 0, 0), thickness=1)
     # near face: x = 9 m, y = +-1 -> u = 100 -+ 100/9; z = 0 -> v = 50 + 1.5*100/9; z = 2 -> v = 50 - 0.5*100/9
     u_left, u_right = round(100 - 100 / 9), round(100 + 100 / 9)
     v_bottom = round(50 + 150 / 9)

@@ -46,7 +46,7 @@ def test_pred_box_swatches_are_the_colours_the_camera_panel_draws():
         box = Boxes(np.array([[10.0, 0.0, 0.0]], np.float32), np.array([[4.0, 2.0, 1.5]], np.float32),
                     np.zeros(1, np.float32), np.zeros((1, 2), np.float32), np.array([sw.class_id]),
                     np.ones(1, np.float32))
-        drawn = draw_boxes(cam.image, cam, box, None)
+        drawn = draw_boxes(cam.image, box, cam.cam_to_ego, cam.intrinsic)
         assert drawn.any(), "box not visible in the test camera"
         # anti-aliased 1 px lines between integer end points: the strongest pixel is the colour within a few levels
         assert np.abs(np.subtract(_dominant(drawn), sw.color)).max() <= 6, sw.label
@@ -352,8 +352,8 @@ def test_gt_boxes_in_camera_panels_are_dashed_in_the_gt_class_colour():
     cam = _camera()
     box = Boxes(np.array([[10.0, 0.0, 0.0]], np.float32), np.array([[4.0, 2.0, 1.6]], np.float32),
                 np.zeros(1, np.float32), np.zeros((1, 2), np.float32), np.array([0]), np.ones(1, np.float32))
-    solid = draw_boxes(cam.image, cam, box, None)
-    dashed = draw_boxes(cam.image, cam, box, None, gt=True)
+    solid = draw_boxes(cam.image, box, cam.cam_to_ego, cam.intrinsic)
+    dashed = draw_boxes(cam.image, box, cam.cam_to_ego, cam.intrinsic, gt=True)
     close = lambda a, b: np.abs(np.subtract(a, b)).max() <= 6  # anti-aliased lines: within a few levels
     assert close(_dominant(solid), class_color(0))
     assert close(_dominant(dashed), L.gt_class_color(0)) and not close(_dominant(dashed), class_color(0))

@@ -15,28 +15,45 @@ MAX_ENTROPY = float(np.log(59.0))
 SEPARATOR = 4
 
 
-def draw_boxes(image: np.ndarray, cam: CameraView, boxes: Boxes, color: tuple[int, int, int] | None,
-               gt: bool = False) -> np.ndarray:
-    """Projected wireframes on a copy of ``image``: solid in class colours when ``color`` is None (one colour
-    otherwise); ``gt``: dashed in the GT class colours (:data:`viewers.legend.GT_DASH_PX`)."""
+def draw_boxes(image: np.ndarray, boxes: Boxes, cam_to_ego: np.ndarray, intrinsic: np.ndarray, *,
+               color: tuple[int, int, int] | None = None, gt: bool = False, thickness: int = 1) -> np.ndarray:
+    """Wireframes of ``boxes`` (ego frame, metres) projected into a copy of the RGB ``image`` of the pinhole camera
+    ``(cam_to_ego [4, 4], intrinsic [3, 3])``, anti-aliased lines ``thickness`` px wide: solid in class colours when
+    ``color`` is None (one colour otherwise); ``gt``: dashed in the GT class colours (:data:`viewers.legend.GT_DASH_PX`).
+    The one box drawer of every camera picture (GUI panels, video, README figures)."""
     from viewers import legend as lg  # legend reads this module's constants
 
     out = np.ascontiguousarray(image.copy())
-    segs, owner = projected_box_segments(boxes.centers, boxes.sizes, boxes.yaw, cam.cam_to_ego, cam.intrinsic,
-                                         image.shape[:2])
-    if not len(segs):
+    if not len(boxes):
         return out
+    segs, owner = projected_box_segments(boxes.centers, boxes.sizes, boxes.yaw, cam_to_ego, intrinsic,
+                                         image.shape[:2])
     if gt:
         segs, owner = lg.dashed_segments(segs, *lg.GT_DASH_PX, owner=owner)
-        cols = lg.gt_class_colors(boxes.labels[owner])
+    if not len(segs):
+        return out
+    if color is not None:
+        cols = np.tile(np.asarray(color, np.uint8), (len(segs), 1))
     else:
-        cols = class_colors(boxes.labels[owner]) if color is None else \
-            np.tile(np.asarray(color, np.uint8), (len(segs), 1))
+        cols = lg.gt_class_colors(boxes.labels[owner]) if gt else class_colors(boxes.labels[owner])
     pts = np.clip(np.round(segs), -1e4, 1e4).astype(np.int32).reshape(-1, 2, 1, 2)  # [k, 2 ends, 1, xy]
     uniq, which = np.unique(cols.reshape(-1, 3), axis=0, return_inverse=True)
     for k, c in enumerate(uniq):
-        cv2.polylines(out, list(pts[which.reshape(-1) == k]), False, tuple(int(x) for x in c), 1, cv2.LINE_AA)
+        cv2.polylines(out, list(pts[which.reshape(-1) == k]), False, tuple(int(x) for x in c), thickness,
+                      cv2.LINE_AA)
     return out
+
+
+def draw_gt_and_predictions(image: np.ndarray, cam_to_ego: np.ndarray, intrinsic: np.ndarray, pred: Boxes,
+                            gt: Boxes | None, thickness: int = 1) -> np.ndarray:
+    """:func:`draw_boxes` of ``gt`` (dashed, GT colours) and then of ``pred`` (solid, class colours) on top."""
+    out = image if gt is None else draw_boxes(image, gt, cam_to_ego, intrinsic, gt=True, thickness=thickness)
+    return draw_boxes(out, pred, cam_to_ego, intrinsic, thickness=thickness)
+
+
+def gt_image(cam: CameraView, gt: Boxes | None) -> np.ndarray:
+    """The camera's image with ``gt`` drawn (dashed), or the image itself when there is no GT."""
+    return cam.image if gt is None else draw_boxes(cam.image, gt, cam.cam_to_ego, cam.intrinsic, gt=True)
 
 
 def depth_strip(cam: CameraView) -> np.ndarray:
@@ -53,9 +70,8 @@ def camera_panel(cam: CameraView, pred: Boxes, gt: Boxes | None, probe_uv: tuple
     """``[H, 3 W + 2 sep, 3]`` uint8: image (GT dashed in GT class colours, predictions solid by class, probe pixel
     as a ring), expected depth, entropy. ``strip``: :func:`depth_strip` of ``cam`` and ``base``: the image with
     ``gt`` drawn, when the caller keeps them (they depend on the sample only)."""
-    img = base if base is not None else (draw_boxes(cam.image, cam, gt, None, gt=True) if gt is not None
-                                         else cam.image)
-    img = draw_boxes(img, cam, pred, None)
+    img = base if base is not None else gt_image(cam, gt)
+    img = draw_boxes(img, pred, cam.cam_to_ego, cam.intrinsic)
     if probe_uv is not None:
         cv2.circle(img, (int(round(probe_uv[0])), int(round(probe_uv[1]))), 5, (255, 0, 255), 2)
     return np.concatenate([img, strip if strip is not None else depth_strip(cam)], 1)

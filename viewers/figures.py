@@ -19,10 +19,11 @@ import torch
 
 from beverse.config import CAMERA_NAMES, MAP_CLASSES, BEVGrid, get_config
 from viewers import bev_layers
+from viewers.camera_panels import draw_boxes, draw_gt_and_predictions
 from viewers.colors import class_color
 from viewers.frame import Boxes, StudioFrame
 from viewers.frame_builder import cam_to_ego_matrix, denormalize, gt_boxes_of, network_intrinsic
-from viewers.geometry3d import box_corners, cell_centers, project_to_image, projected_box_segments
+from viewers.geometry3d import box_corners, cell_centers, project_to_image
 
 PANEL_GAP = 4
 FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -32,17 +33,6 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     out = img.copy()
     cv2.rectangle(out, (0, 0), (min(out.shape[1], 9 * len(text) + 10), 20), (0, 0, 0), -1)
     cv2.putText(out, text, (5, 15), FONT, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
-    return out
-
-
-def draw_boxes(img: np.ndarray, boxes: Boxes, cam_to_ego: np.ndarray, intrinsic: np.ndarray,
-               colour: tuple[int, int, int] | None = None, thickness: int = 2) -> np.ndarray:
-    """Wireframes of ``boxes`` (ego frame) on an RGB image of the camera ``(cam_to_ego, intrinsic)``."""
-    segs, owner = projected_box_segments(boxes.centers, boxes.sizes, boxes.yaw, cam_to_ego, intrinsic, img.shape[:2])
-    out = img.copy()
-    for (a, b), i in zip(segs, owner):
-        c = colour or class_color(int(boxes.labels[i]))
-        cv2.line(out, tuple(int(round(v)) for v in a), tuple(int(round(v)) for v in b), c, thickness, cv2.LINE_AA)
     return out
 
 
@@ -107,7 +97,7 @@ def data_figure(item: Mapping[str, Any], map_grid: BEVGrid, motion_grid: BEVGrid
     panels = []
     for name, (img, c2e, k) in zip(CAMERA_NAMES, _cameras_of(item)):
         img = draw_map_points(img, indices, map_grid, c2e, k)
-        panels.append(_label(draw_boxes(img, gt, c2e, k), name))
+        panels.append(_label(draw_boxes(img, gt, c2e, k, thickness=2), name))
     cams = _camera_grid(panels)
     bev_map = _bev_boxes(bev_layers.map_rgb(indices), gt, map_grid)
     inst = np.asarray(item["motion_instance"])[0]
@@ -135,14 +125,14 @@ def prediction_figure(frame: StudioFrame, item: Mapping[str, Any], score_thresho
     trajectories; the legends of all of it in a strip below."""
     from viewers import legend as lg
     from viewers.frame import BevLayer
-    from viewers.video import draw_camera_boxes
 
     keep = frame.pred_boxes.scores >= score_threshold
     pred = Boxes(*(getattr(frame.pred_boxes, f)[keep] for f in ("centers", "sizes", "yaw", "velocity", "labels", "scores")))
     gt = frame.gt_boxes or Boxes.empty()
     panels = []
     for cam in frame.cameras:
-        panels.append(_label(draw_camera_boxes(cam.image, cam.cam_to_ego, cam.intrinsic, pred, gt), cam.name))
+        panels.append(_label(draw_gt_and_predictions(cam.image, cam.cam_to_ego, cam.intrinsic, pred, gt, thickness=2),
+                             cam.name))
     cams = _camera_grid(panels)
     h = cams.shape[0]
     tiles = []

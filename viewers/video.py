@@ -6,7 +6,7 @@ scene time at the default ``--fps 2``, i.e. real time):
 
 * a title line: scene, keyframe index, time since the first exported keyframe, model / weights;
 * the 6 cameras (network-input images, upscaled) with the boxes projected into them
-  (:func:`viewers.geometry3d.projected_box_segments`): predictions solid in their class colour, GT dashed in the
+  (:func:`viewers.camera_panels.draw_boxes`): predictions solid in their class colour, GT dashed in the
   lighter GT colour of the class (:mod:`viewers.legend`);
 * a top-down render (ego frame, forward up, ego left on the left, as every BEV picture of the studio): a metric
   grid with metre labels, the predicted map underneath, GT and predicted box footprints with headings, the ego
@@ -36,9 +36,10 @@ import numpy as np
 from beverse.config import BEVGrid
 from viewers import bev_layers
 from viewers import legend as lg
+from viewers.camera_panels import draw_gt_and_predictions
 from viewers.colors import class_colors
 from viewers.frame import BevLayer, Boxes, CameraView, StudioFrame
-from viewers.geometry3d import box_corners, projected_box_segments
+from viewers.geometry3d import box_corners
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 BACKGROUND = (255, 255, 255)
@@ -103,32 +104,13 @@ def _scaled_intrinsic(k: np.ndarray, s: float) -> np.ndarray:
     return out
 
 
-def draw_camera_boxes(img: np.ndarray, cam_to_ego: np.ndarray, intrinsic: np.ndarray, pred: Boxes,
-                      gt: Boxes | None) -> np.ndarray:
-    """Projected wireframes on a copy of ``img`` (whose pinhole is ``intrinsic``): GT dashed in GT class colours,
-    then predictions solid in class colours."""
-    out = np.ascontiguousarray(img.copy())
-    hw = img.shape[:2]
-    if gt is not None and len(gt):
-        segs, owner = projected_box_segments(gt.centers, gt.sizes, gt.yaw, cam_to_ego, intrinsic, hw)
-        dashes, downer = lg.dashed_segments(segs, *lg.GT_DASH_PX, owner=owner)
-        cols = lg.gt_class_colors(gt.labels[downer]) if len(downer) else np.zeros((0, 3), np.uint8)
-        for (a, b), c in zip(dashes, cols):
-            _line(out, a, b, c, 2)
-    if len(pred):
-        segs, owner = projected_box_segments(pred.centers, pred.sizes, pred.yaw, cam_to_ego, intrinsic, hw)
-        for (a, b), c in zip(segs, class_colors(pred.labels[owner])):
-            _line(out, a, b, c, 2)
-    return out
-
-
 def camera_tile(cam: CameraView, pred: Boxes, gt: Boxes | None, width: int) -> np.ndarray:
     """One camera resized to ``width`` with projected boxes and its name."""
     h0, w0 = cam.image.shape[:2]
     s = width / w0
     height = int(round(h0 * s))
     img = cv2.resize(cam.image, (width, height), interpolation=cv2.INTER_LINEAR)
-    img = draw_camera_boxes(img, cam.cam_to_ego, _scaled_intrinsic(cam.intrinsic, s), pred, gt)
+    img = draw_gt_and_predictions(img, cam.cam_to_ego, _scaled_intrinsic(cam.intrinsic, s), pred, gt, thickness=2)
     title = CAMERA_TITLES.get(cam.name, cam.name)
     tw = cv2.getTextSize(title, FONT, 0.5, 1)[0][0]
     cv2.rectangle(img, (0, 0), (tw + 12, 22), (0, 0, 0), -1)

@@ -38,7 +38,7 @@ import viser.uplot
 from beverse.config import CAMERA_NAMES, BEVGrid
 from beverse.metrics.depth import DepthErrorSums
 from viewers.backend import FrameRequest, SceneSummary, StudioBackend
-from viewers.camera_panels import camera_panel, depth_strip, draw_boxes
+from viewers.camera_panels import camera_panel, depth_strip, gt_image
 from viewers.frame import DepthProbe, StudioFrame
 from viewers.frame_builder import part_probe
 from viewers.geometry3d import pick_camera_pixel, ray_ground_point
@@ -719,7 +719,7 @@ class ClientView:
                uv: tuple[float, float] | None) -> np.ndarray:
         """The camera's GUI panel (image with GT and predicted boxes and the probe ring, depth strip), memoised."""
         def base() -> np.ndarray:
-            return draw_boxes(cam.image, cam, gt, None, gt=True) if gt is not None else cam.image
+            return gt_image(cam, gt)
         strip = self.pictures.get((cam,), "strip", lambda: depth_strip(cam))
         return self.pictures.get((cam, det), ("panel", view.score_threshold, view.show_gt, uv), lambda: camera_panel(
             cam, pred(), gt, uv, strip=strip, base=self.pictures.get((cam,), ("gt", view.show_gt), base)))
