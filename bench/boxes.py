@@ -8,7 +8,9 @@ uses, and both are counted above ``--score`` (the studio's default threshold 0.3
 
 Velocities (the "velocity [0, 0] for every box" defect): every GT box moving faster than ``MOVING_MPS`` is matched to
 the highest-scored shown (de-duplicated) box of its class whose centre is within ``MATCH_M``; the result gives the
-GT and predicted speeds of those pairs (median) and the share of them predicted as moving.
+GT and predicted speeds of those pairs (median), the share of them predicted as moving and, over those, the cosine
+between the predicted and the GT direction of motion (median). ``--no-temporal`` runs the studio's "temporal off"
+switch (the present frame repeated, no ego-motion): what the model predicts without any past frame.
 
 Boxes on the ego car (the "bus on the ego" defect): shown boxes whose BEV footprint overlaps the ego car the viewers
 draw (:mod:`viewers.ego_car`: 4.6 x 1.9 m, rear 1.0 m behind the ego origin), raw and de-duplicated, per keyframe.
@@ -31,6 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default=None, help="scene name (default: the first)")
     p.add_argument("--keyframes", type=cli_args.positive_int, default=20, help="first N keyframes (default 20)")
     p.add_argument("--score", type=float, default=0.3, help="score threshold of the shown boxes (default 0.3)")
+    p.add_argument("--no-temporal", action="store_true",
+                   help="the studio's temporal-off switch: the present frame repeated instead of the past frames")
 
 
 MOVING_MPS = 1.0
@@ -39,10 +43,11 @@ MATCH_M = 2.0
 """Largest centre distance (m, BEV) of a prediction matched to a GT box."""
 
 
-def velocity_pairs(pred: Any, gt: Any, score: float) -> list[tuple[float, float, int]]:
-    """(GT speed, predicted speed, class id), speeds in m/s, for every GT box of ``gt`` moving faster than
-    :data:`MOVING_MPS` that has a prediction of ``pred`` (score >= ``score``, same class, BEV centre within
-    :data:`MATCH_M`; the highest-scored one)."""
+def velocity_pairs(pred: Any, gt: Any, score: float) -> list[tuple[float, float, int, float]]:
+    """(GT speed, predicted speed, class id, direction cosine), speeds in m/s, for every GT box of ``gt`` moving
+    faster than :data:`MOVING_MPS` that has a prediction of ``pred`` (score >= ``score``, same class, BEV centre
+    within :data:`MATCH_M`; the highest-scored one). The cosine is between the two (vx, vy); 0 for a predicted
+    velocity of exactly 0."""
     pred = pred.above(score)
     out = []
     for i in np.flatnonzero(np.linalg.norm(gt.velocity, axis=1) > MOVING_MPS):
@@ -50,8 +55,9 @@ def velocity_pairs(pred: Any, gt: Any, score: float) -> list[tuple[float, float,
                               & (np.linalg.norm(pred.centers[:, :2] - gt.centers[i, :2], axis=1) <= MATCH_M))
         if len(cand):
             j = cand[np.argmax(pred.scores[cand])]
-            out.append((float(np.linalg.norm(gt.velocity[i])), float(np.linalg.norm(pred.velocity[j])),
-                        int(gt.labels[i])))
+            g, p = float(np.linalg.norm(gt.velocity[i])), float(np.linalg.norm(pred.velocity[j]))
+            cos = float(np.dot(gt.velocity[i], pred.velocity[j]) / (g * p)) if p > 0 else 0.0
+            out.append((g, p, int(gt.labels[i]), cos))
     return out
 
 
@@ -74,14 +80,16 @@ def on_ego(boxes: Any, score: float) -> int:
     return int((rotated_iou_pairs(torch.tensor(bev), torch.tensor(ego)) > 0).sum())
 
 
-def _velocities(pairs: list[tuple[float, float, int]], by_class: bool = True) -> dict[str, Any]:
+def _velocities(pairs: list[tuple[float, float, int, float]], by_class: bool = True) -> dict[str, Any]:
     if not pairs:
         return {"matched_moving": 0}
-    g, p, c = np.asarray(pairs).T
+    g, p, c, cos = np.asarray(pairs).T
+    moving = p > MOVING_MPS / 2
     out: dict[str, Any] = {"matched_moving": len(pairs), "gt_speed_median": float(np.median(g)),
                            "pred_speed_median": float(np.median(p)),
                            "abs_speed_error_median": float(np.median(np.abs(p - g))),
-                           "share_predicted_moving": float(np.mean(p > MOVING_MPS / 2))}
+                           "share_predicted_moving": float(np.mean(moving)),
+                           "direction_cosine_median": float(np.median(cos[moving])) if moving.any() else None}
     if by_class:
         out["by_class"] = {CLASS_NAMES[k]: _velocities([q for q in pairs if q[2] == k], by_class=False)
                            for k in sorted({q[2] for q in pairs})}
@@ -100,6 +108,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from beverse.loading import load_model
     from beverse.postprocess.detection import Detections
     from beverse.postprocess.display import DisplayDedupConfig, dedupe_for_display
+    from viewers.backend import FrameRequest
     from viewers.dataset_view import DatasetView
     from viewers.frame import Boxes
     from viewers.frame_builder import FrameOptions
@@ -113,10 +122,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     pipe = FramePipeline(loaded.model, source, options=FrameOptions(display_dedup=DisplayDedupConfig()))
     on = DisplayDedupConfig(enabled=True)
     rows = []
-    pairs: list[tuple[float, float, int]] = []
+    pairs: list[tuple[float, float, int, float]] = []
+    request = FrameRequest(temporal=not getattr(args, "no_temporal", False))
     try:
         for token in scene.sample_tokens[: 2 if args.quick else args.keyframes]:
-            f = pipe.frame(token)
+            f = pipe.frame(token, request)
             b = f.pred_boxes
             boxes9 = np.concatenate([b.centers[:, :2], (b.centers[:, 2] - b.sizes[:, 2] / 2)[:, None], b.sizes,
                                      b.yaw[:, None], b.velocity], 1)
@@ -133,7 +143,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         pipe.close()
     res: dict[str, Any] = {
         "bench": "boxes", "config": args.config, "checkpoint": None if checkpoint is None else str(checkpoint),
-        "scene": scene.name, "score": args.score, "keyframes": rows,
+        "scene": scene.name, "score": args.score, "temporal": request.temporal, "keyframes": rows,
         "raw": _jumps([r["raw"] for r in rows]), "deduplicated": _jumps([r["deduplicated"] for r in rows]),
         "velocity": _velocities(pairs), "machine": machine(),
         "on_ego": {k: sum(r[f"{k}_on_ego"] for r in rows) for k in ("raw", "deduplicated")},
@@ -147,8 +157,9 @@ def render(r: dict[str, Any]) -> str:
     keys = [k for k in ("raw", "deduplicated", "gt") if k in r]
     rows = [[k, r[k]["mean"], r[k]["max_jump"], r[k]["median_jump"]] for k in keys]
     weights = r["checkpoint"] or "random weights (no checkpoint given or found)"
+    temporal = "" if r.get("temporal", True) else ", temporal off (present frame repeated)"
     return (f"bench boxes: {r['config']} ({weights}) on {r['scene']}, {len(r['keyframes'])} keyframes, "
-            f"score >= {r['score']}\n"
+            f"score >= {r['score']}{temporal}\n"
             + table(["boxes", "mean per keyframe", "largest jump", "median jump"], rows) + "\n"
             + f"boxes on the ego car, all keyframes: {r['on_ego']['raw']} raw, {r['on_ego']['deduplicated']} "
             "de-duplicated\n" + _render_velocity(r))
@@ -161,10 +172,15 @@ def _render_velocity(r: dict[str, Any]) -> str:
     return (f"velocity: {v['matched_moving']} GT boxes moving > {MOVING_MPS} m/s with a shown prediction within "
             f"{MATCH_M} m: GT speed median {v['gt_speed_median']:.2f} m/s, predicted {v['pred_speed_median']:.2f}, "
             f"|error| median {v['abs_speed_error_median']:.2f}; {100 * v['share_predicted_moving']:.0f} % predicted "
-            f"moving (> {MOVING_MPS / 2} m/s)" + "".join(
+            f"moving (> {MOVING_MPS / 2} m/s){_cosine(v)}" + "".join(
                 f"\n  {name}: {c['matched_moving']} matched, GT {c['gt_speed_median']:.2f} m/s, predicted "
-                f"{c['pred_speed_median']:.2f}, {100 * c['share_predicted_moving']:.0f} % moving"
+                f"{c['pred_speed_median']:.2f}, {100 * c['share_predicted_moving']:.0f} % moving{_cosine(c)}"
                 for name, c in v["by_class"].items()))
+
+
+def _cosine(v: dict[str, Any]) -> str:
+    c = v.get("direction_cosine_median")
+    return "" if c is None else f", direction cosine median {c:.2f}"
 
 
 def main(args: argparse.Namespace) -> int:

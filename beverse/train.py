@@ -127,6 +127,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--swin-imagenet", type=cli_args.existing_file, default=None,
                         help="ImageNet backbone weights (official Swin release, or torchvision ResNet), non-strict")
     parser.add_argument("--cbgs", action="store_true", help="CBGS class-balanced resampling of the train set")
+    parser.add_argument("--no-augment", action="store_true",
+                        help="train on the deterministic evaluation transform: no image or BEV augmentation (a "
+                             "training aid, not the paper's recipe; e.g. with --train-only to re-fit a sub-head)")
     parser.add_argument("--log-every", type=cli_args.positive_int, default=10, help="iterations per log line")
     parser.add_argument("--save-every", type=cli_args.non_negative_int, default=0,
                         help="also write OUT/latest.pth every N iterations (0: only at epoch ends and the end)")
@@ -462,13 +465,15 @@ class LogWindow:
 
 
 def build_train_dataset(cfg: BEVerseConfig, args: argparse.Namespace, rank: int = 0) -> Dataset:
-    """The augmented training set of ``args`` (version defaults to the dataroot's only ``v1.0-*`` folder);
-    augmentation seeded by (seed, rank)."""
+    """The training set of ``args`` (version defaults to the dataroot's only ``v1.0-*`` folder): augmented, the
+    augmentation seeded by (seed, rank), unless ``args.no_augment`` (the evaluation transform, items with no box
+    kept)."""
     version = resolve_version(args.dataroot, args.version)
     seed = args.seed * 1000 + rank
     depth = getattr(args, "depth_weight", 0.0) > 0
     def dataset(split: str | None) -> BEVerseDataset:
-        return BEVerseDataset(args.dataroot, version, cfg, split, train=True, seed=seed, depth_targets=depth,
+        return BEVerseDataset(args.dataroot, version, cfg, split, train=not getattr(args, "no_augment", False),
+                              seed=seed, depth_targets=depth,
                               info_cache=TRAIN_INFO_CACHE)
 
     try:

@@ -205,11 +205,24 @@ def test_velocity_pairs_match_moving_gt_to_the_best_shown_box_of_its_class():
     pred = boxes([(0.5, 0, 0, 1), (1.0, 0, 6, 8),  # two near the 5 m/s car: the higher score (6, 8) wins
                   (10, 0, 9, 9),                   # near a GT at 0.5 m/s: not moving, not counted
                   (23, 0, 2, 0),                   # 3 m from the 2 m/s car: too far
-                  (30, 1, 0, -1.5),                # the 2 m/s pedestrian (class 8)
+                  (30, 1, 1.2, -0.9),              # the 2 m/s pedestrian (class 8): 1.5 m/s, cosine 1.8 / 3
                   (30, 0, 5, 0)],                  # a car on the pedestrian: other class
                  [0, 0, 0, 0, 8, 0], [0.5, 0.9, 0.9, 0.9, 0.4, 0.2])
-    assert velocity_pairs(pred, gt, 0.3) == [(5.0, 10.0, 0), (2.0, 1.5, 8)]
-    assert velocity_pairs(pred, gt, 0.45) == [(5.0, 10.0, 0)]  # the pedestrian's box is below the threshold
+    pairs = velocity_pairs(pred, gt, 0.3)
+    assert [p[:3] for p in pairs] == [(5.0, 10.0, 0), (2.0, pytest.approx(1.5), 8)]
+    assert [p[3] for p in pairs] == [pytest.approx(1.0), pytest.approx(0.6)]
+    assert [p[:3] for p in velocity_pairs(pred, gt, 0.45)] == [(5.0, 10.0, 0)]  # the pedestrian's box: below 0.45
+
+
+def test_velocity_summary_takes_the_direction_over_the_boxes_predicted_moving():
+    from bench.boxes import _velocities
+
+    pairs = [(5.0, 10.0, 0, 1.0), (2.0, 1.5, 8, 0.6), (3.0, 0.0, 0, 0.0), (4.0, 0.2, 0, -1.0)]
+    v = _velocities(pairs)
+    assert v["matched_moving"] == 4 and v["share_predicted_moving"] == 0.5
+    assert v["direction_cosine_median"] == pytest.approx(0.8)  # the two slower than 0.5 m/s do not count
+    assert v["by_class"]["car"]["direction_cosine_median"] == 1.0
+    assert _velocities([(3.0, 0.0, 0, 0.0)])["direction_cosine_median"] is None
 
 
 def test_on_ego_counts_the_boxes_over_the_drawn_ego_car():

@@ -415,3 +415,26 @@ def test_reinit_gives_matched_modules_their_from_scratch_init(tmp_path):
     with pytest.raises(ValueError, match="--init-from"):
         Trainer(cfg, _args(tmp_path / "c", "--max-iters", "2", "--reinit", pattern), dataset=ds,
                 collate_fn=fake_collate)
+
+
+@pytest.mark.skipif(not (SAMPLE_DATA / "v1.0-mini").is_dir(), reason="no sample_data dataroot")
+def test_no_augment_trains_on_the_evaluation_items(tmp_path):
+    from beverse.config import get_config
+    from beverse.data.dataset import BEVerseDataset
+    from beverse.data.versions import resolve_version
+    from beverse.train import build_train_dataset
+
+    cfg = get_config("nano")
+    argv = ["--config", "nano", "--dataroot", str(SAMPLE_DATA), "--out", str(tmp_path), "--split", "all"]
+    plain = build_train_dataset(cfg, parse_args([*argv, "--no-augment"]))
+    augmented = build_train_dataset(cfg, parse_args(argv))
+    reference = BEVerseDataset(SAMPLE_DATA, resolve_version(SAMPLE_DATA, None), cfg, None, train=False)
+    assert len(plain) == len(reference) == len(augmented)
+    index = 7
+    got, want, aug = plain[index], reference[index], augmented[index]
+    assert got["meta"]["sample_token"] == want["meta"]["sample_token"] == aug["meta"]["sample_token"]
+    torch.testing.assert_close(got["aug_transform"], torch.eye(4), rtol=0, atol=0)
+    for key in ("imgs", "rots", "trans", "post_rots", "post_trans", "gt_boxes", "semantic_indices"):
+        torch.testing.assert_close(got[key], want[key], rtol=0, atol=0)
+    assert not torch.equal(aug["aug_transform"], torch.eye(4))
+    assert not torch.equal(aug["imgs"], want["imgs"])
