@@ -193,6 +193,29 @@ def test_bench_boxes_quick():
         assert v["gt_speed_median"] > 1.0 and 0.0 <= v["share_predicted_moving"] <= 1.0
 
 
+def test_bench_boxes_no_temporal_asks_the_pipeline_for_the_temporal_off_frames(monkeypatch):
+    """``--no-temporal`` is the studio's switch: every keyframe is requested with temporal fusion off."""
+    import argparse
+
+    from bench import boxes
+    from bench.cli import add_arguments
+    from viewers.pipeline import FramePipeline
+
+    requests = []
+    frame = FramePipeline.frame
+
+    def recording(self, token, request, *a, **kw):
+        requests.append(request)
+        return frame(self, token, request, *a, **kw)
+
+    monkeypatch.setattr(FramePipeline, "frame", recording)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    res = boxes.run(parser.parse_args(["boxes", "--quick", "--scene", "scene-0103", "--no-temporal"]))
+    assert res["temporal"] is False and len(res["keyframes"]) == 2
+    assert [r.temporal for r in requests] == [False, False] and all(r.align for r in requests)
+
+
 def test_velocity_pairs_match_moving_gt_to_the_best_shown_box_of_its_class():
     from bench.boxes import velocity_pairs
     from viewers.frame import Boxes
