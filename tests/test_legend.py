@@ -417,7 +417,7 @@ def test_legend_keys_follow_the_view():
     from viewers.viser_scene import MapMode, Overlay, ViewState, legend_keys
 
     view = ViewState(overlays={Overlay.MAP, Overlay.MOTION_FLOW}, map_mode=MapMode.DIFF, show_points=False)
-    assert legend_keys(None, view) == ["pred_boxes", "gt_boxes", "map_diff", "motion_flow", "probe_ray"]
+    assert legend_keys(None, view) == ["pred_boxes", "pred_velocity", "gt_boxes", "map_diff", "motion_flow", "probe_ray"]
     view = ViewState(overlays=set(), show_pred=False, show_gt=False)
     assert legend_keys(None, view) == ["lifted_points", "probe_ray"]
     for k in legend_keys(None, ViewState(overlays=set(Overlay))):

@@ -155,3 +155,16 @@ def test_ego_car_glb_round_trip():
     mesh = trimesh.load(io.BytesIO(ego_car_glb()), file_type="glb", force="mesh")
     lo, hi = mesh.bounds
     assert hi[0] - lo[0] == pytest.approx(4.6, abs=0.05) and lo[2] >= -1e-6 and hi[2] == pytest.approx(1.5, abs=0.05)
+
+
+def test_velocity_arrows_start_at_the_legends_threshold():
+    from viewers import legend as lg
+
+    note = lg.legend_for("pred_velocity").note
+    assert f"< {lg.VELOCITY_ARROW_MIN_SPEED:g} m/s" in note and "1 s" in note
+    lo, hi = lg.VELOCITY_ARROW_MIN_SPEED * 0.95, lg.VELOCITY_ARROW_MIN_SPEED * 1.05
+    boxes = Boxes(np.array([[0, 0, 1.0], [5, 5, 1.0]], np.float32), np.ones((2, 3), np.float32), np.zeros(2, np.float32),
+                  np.array([[0.0, lo], [0.0, -hi]], np.float32), np.zeros(2, np.int64), np.ones(2, np.float32))
+    segs, owner = velocity_segments(boxes)
+    assert set(owner) == {1}  # only the box at or above the threshold
+    assert np.allclose(segs[0, 1] - segs[0, 0], [0.0, -hi, 0.0])  # 1 s of travel

@@ -63,6 +63,8 @@ FEATURE_NORM_CMAP = cv2.COLORMAP_JET
 NO_DEPTH_COLOR: RGB = (128, 128, 128)
 """Pixels without GT depth in :func:`gt_depth_rgb` / :func:`depth_error_rgb` (neutral grey: neither colour map
 reaches it, and an error of 0 is black in inferno)."""
+VELOCITY_ARROW_MIN_SPEED = 0.2
+"""Predicted boxes slower than this (m/s) get no velocity arrow (viser and rerun draw one of 1 s of travel)."""
 FUTURE_STEP_S = 0.5
 """Seconds between prediction horizon steps (nuScenes keyframes, 2 Hz)."""
 
@@ -154,7 +156,7 @@ class Legend:
     note: str = ""
 
 
-OTHER_KEYS: tuple[str, ...] = ("pred_boxes", "gt_boxes", "boxes", "expected_depth", "depth_entropy", "gt_depth",
+OTHER_KEYS: tuple[str, ...] = ("pred_boxes", "pred_velocity", "gt_boxes", "boxes", "expected_depth", "depth_entropy", "gt_depth",
                                "depth_abs_error", "lifted_points", "probe_ray")
 """Legend keys that are not BEV layers."""
 
@@ -299,6 +301,8 @@ def all_legends(max_depth: float = MAX_DEPTH, max_entropy: float = MAX_ENTROPY,
     out = [
         Legend("pred_boxes", "predicted boxes (solid)", class_swatches(False),
                note="class colour; label = class + score"),
+        Legend("pred_velocity", "velocity arrows (predicted)",
+               note=f"class colour; 1 s of travel; none < {VELOCITY_ARROW_MIN_SPEED:g} m/s"),
         Legend("gt_boxes", "GT boxes (dashed, lighter)", class_swatches(True), note="same hue as the class, lighter"),
         Legend(BevLayer.DET_HEATMAP.value, "detection heatmap", bar=probability_bar("object centre"),
                note="max over classes"),

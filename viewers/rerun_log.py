@@ -217,7 +217,7 @@ def blueprint() -> rrb.Blueprint:
 # static
 
 
-STUDIO_LEGENDS: tuple[str, ...] = ("pred_boxes", "gt_boxes", BevLayer.MAP_PRED.value, BevLayer.MAP_DIFF.value,
+STUDIO_LEGENDS: tuple[str, ...] = ("pred_boxes", "pred_velocity", "gt_boxes", BevLayer.MAP_PRED.value, BevLayer.MAP_DIFF.value,
                                    BevLayer.DET_HEATMAP.value, BevLayer.MOTION_FLOW.value, "lifted_points")
 DEPTH_LEGENDS: tuple[str, ...] = ("expected_depth", "gt_depth", "depth_entropy", "depth_abs_error")
 
@@ -406,7 +406,7 @@ def log_pred_boxes(rec: rr.RecordingStream, pred: Boxes) -> None:
     rec.log("world/ego/pred_labels", rr.Points3D(tops.reshape(-1, 3), labels=[labels[i] for i in keep],
                                                  colors=class_colors(pred.labels[keep]), radii=0.12,
                                                  show_labels=True))
-    moving = np.linalg.norm(pred.velocity, axis=1) > 0.2
+    moving = np.linalg.norm(pred.velocity, axis=1) >= legend.VELOCITY_ARROW_MIN_SPEED
     vectors = np.concatenate([pred.velocity[moving], np.zeros((int(moving.sum()), 1), np.float32)], 1)
     rec.log("world/ego/pred_velocity", rr.Arrows3D(origins=pred.centers[moving], vectors=vectors,
                                                    colors=class_colors(pred.labels[moving])))

@@ -36,7 +36,6 @@ CATEGORICAL_LAYERS = frozenset({BevLayer.MAP_PRED, BevLayer.MAP_GT, BevLayer.MAP
 LAYER_HEIGHT: dict[BevLayer, float] = {l: 0.02 + 0.02 * i for i, l in enumerate(BevLayer)}
 CONTINUOUS_ALPHA = 170
 CAMERA_FRUSTUM_SCALE = 1.2
-MIN_SPEED = 0.2  # m/s: slower boxes get no velocity arrow
 MAX_LABELS = 8
 """Default number of box labels (top-N by score near the ego, :func:`viewers.legend.label_selection`)."""
 LABEL_MAX_DISTANCE_M = 40.0
@@ -112,7 +111,7 @@ def velocity_segments(boxes: Boxes, head: float = 0.5) -> tuple[np.ndarray, np.n
     for i in range(len(boxes)):
         v = boxes.velocity[i]
         speed = float(np.linalg.norm(v))
-        if speed < MIN_SPEED:
+        if speed < lg.VELOCITY_ARROW_MIN_SPEED:
             continue
         start = boxes.centers[i] + np.array([0.0, 0.0, boxes.sizes[i, 2] / 2], np.float32)
         d = np.array([v[0], v[1], 0.0], np.float32)
@@ -154,7 +153,7 @@ def legend_keys(frame: StudioFrame | None, view: ViewState) -> list[str]:
     box sets, the visible BEV layers, lifted points, the probe ray."""
     keys: list[str] = []
     if view.show_pred:
-        keys.append("pred_boxes")
+        keys += ["pred_boxes", "pred_velocity"]
     if view.show_gt and (frame is None or frame.gt_boxes is not None):
         keys.append("gt_boxes")
     visible = view.visible_layers()
