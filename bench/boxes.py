@@ -10,7 +10,10 @@ Velocities (the "velocity [0, 0] for every box" defect): every GT box moving fas
 the highest-scored shown (de-duplicated) box of its class whose centre is within ``MATCH_M``; the result gives the
 GT and predicted speeds of those pairs (median), the share of them predicted as moving and, over those, the cosine
 between the predicted and the GT direction of motion (median). ``--no-temporal`` runs the studio's "temporal off"
-switch (the present frame repeated, no ego-motion): what the model predicts without any past frame.
+switch (the present frame repeated, no ego-motion): what the model predicts without any past frame. ``--mirror x|y``
+mirrors every input along that BEV axis at test time, the GT with it (a mirrored world drives on the other side of
+the road): a velocity read from motion keeps its direction (cosine +1), one read from the side of the road turns
+around (cosine -1).
 
 Boxes on the ego car (the "bus on the ego" defect): shown boxes whose BEV footprint overlaps the ego car the viewers
 draw (:mod:`viewers.ego_car`: 4.6 x 1.9 m, rear 1.0 m behind the ego origin), raw and de-duplicated, per keyframe.
@@ -33,10 +36,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default=None, help="scene name (default: the first)")
     p.add_argument("--keyframes", type=cli_args.positive_int, default=20, help="first N keyframes (default 20)")
     p.add_argument("--score", type=float, default=0.3, help="score threshold of the shown boxes (default 0.3)")
+    p.add_argument("--mirror", choices=MIRRORS, default="none",
+                   help="mirror every input (and its GT) along this BEV axis: x -> -x or y -> -y (default: none)")
     p.add_argument("--no-temporal", action="store_true",
                    help="the studio's temporal-off switch: the present frame repeated instead of the past frames")
 
 
+MIRRORS = ("none", "x", "y")
+"""``--mirror`` choices: no mirror, x -> -x (``BevAug.flip_vertical``), y -> -y (``BevAug.flip_horizontal``)."""
 MOVING_MPS = 1.0
 """A GT box faster than this (m/s) counts as moving."""
 MATCH_M = 2.0
@@ -104,6 +111,7 @@ def _jumps(counts: list[int]) -> dict[str, float]:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     import torch
 
+    from beverse.data.augmentation import BevAug
     from beverse.data.dataset import BEVerseDataset
     from beverse.loading import load_model
     from beverse.postprocess.detection import Detections
@@ -116,7 +124,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     checkpoint = default_checkpoint(args)
     loaded = load_model(args.config, checkpoint, "cpu", "fp32")
-    dataset = BEVerseDataset(args.dataroot, args.version, loaded.model.cfg, split=None, train=False)
+    mirror = getattr(args, "mirror", "none")
+    dataset = BEVerseDataset(args.dataroot, args.version, loaded.model.cfg, split=None, train=False,
+                             eval_bev_aug=BevAug(flip_vertical=mirror == "x", flip_horizontal=mirror == "y"))
     source = DatasetView(dataset)
     scene = source.scene(args.scene) if args.scene else source.scenes()[0]
     pipe = FramePipeline(loaded.model, source, options=FrameOptions(display_dedup=DisplayDedupConfig()))
@@ -143,7 +153,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         pipe.close()
     res: dict[str, Any] = {
         "bench": "boxes", "config": args.config, "checkpoint": None if checkpoint is None else str(checkpoint),
-        "scene": scene.name, "score": args.score, "temporal": request.temporal, "keyframes": rows,
+        "scene": scene.name, "score": args.score, "temporal": request.temporal, "mirror": mirror, "keyframes": rows,
         "raw": _jumps([r["raw"] for r in rows]), "deduplicated": _jumps([r["deduplicated"] for r in rows]),
         "velocity": _velocities(pairs), "machine": machine(),
         "on_ego": {k: sum(r[f"{k}_on_ego"] for r in rows) for k in ("raw", "deduplicated")},
@@ -158,6 +168,8 @@ def render(r: dict[str, Any]) -> str:
     rows = [[k, r[k]["mean"], r[k]["max_jump"], r[k]["median_jump"]] for k in keys]
     weights = r["checkpoint"] or "random weights (no checkpoint given or found)"
     temporal = "" if r.get("temporal", True) else ", temporal off (present frame repeated)"
+    if r.get("mirror", "none") != "none":
+        temporal += f", inputs and GT mirrored ({r['mirror']} -> -{r['mirror']})"
     return (f"bench boxes: {r['config']} ({weights}) on {r['scene']}, {len(r['keyframes'])} keyframes, "
             f"score >= {r['score']}{temporal}\n"
             + table(["boxes", "mean per keyframe", "largest jump", "median jump"], rows) + "\n"

@@ -216,6 +216,21 @@ def test_bench_boxes_no_temporal_asks_the_pipeline_for_the_temporal_off_frames(m
     assert [r.temporal for r in requests] == [False, False] and all(r.align for r in requests)
 
 
+def test_bench_boxes_mirror_mirrors_the_inputs_and_their_gt():
+    import argparse
+
+    from bench import boxes
+    from bench.cli import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    argv = ["boxes", "--quick", "--scene", "scene-0103", "--no-temporal"]
+    plain, mirrored = (boxes.run(parser.parse_args(argv + extra)) for extra in ([], ["--mirror", "y"]))
+    assert plain["mirror"] == "none" and mirrored["mirror"] == "y"
+    assert [r["gt"] for r in mirrored["keyframes"]] == [r["gt"] for r in plain["keyframes"]]  # GT mirrored, kept
+    assert "mirrored (y -> -y)" in boxes.render(mirrored)
+
+
 def test_velocity_pairs_match_moving_gt_to_the_best_shown_box_of_its_class():
     from bench.boxes import velocity_pairs
     from viewers.frame import Boxes

@@ -786,3 +786,23 @@ def test_sample_info_cache_is_a_bounded_lru(dataroot):
     for i in range(len(big)):
         big.info(i)
     assert len(big._infos) == len(big)
+
+
+def test_eval_bev_aug_mirrors_the_whole_item(dataroot, dataset, present_item):
+    """A fixed evaluation mirror (y -> -y): boxes, velocities, extrinsics and the BEV map mirrored together, the
+    images untouched, and ``aug_transform`` says so."""
+    from beverse.data.augmentation import BevAug
+
+    mirrored = BEVerseDataset(dataroot, VERSION, small_config(), split=None, train=False,
+                              eval_bev_aug=BevAug(flip_horizontal=True))
+    item = mirrored.load_sample(present_item["meta"]["sample_token"])
+    torch.testing.assert_close(item["aug_transform"], torch.diag(torch.tensor([1.0, -1.0, 1.0, 1.0])))
+    torch.testing.assert_close(item["imgs"], present_item["imgs"], rtol=0, atol=0)
+    flip = torch.tensor([1.0, -1.0, 1.0])
+    torch.testing.assert_close(item["trans"], present_item["trans"] * flip)
+    a, b = present_item["gt_boxes"], item["gt_boxes"]
+    assert len(a) == len(b) > 0
+    torch.testing.assert_close(b[:, 1], -a[:, 1])
+    torch.testing.assert_close(b[:, 8], -a[:, 8])
+    torch.testing.assert_close(b[:, [0, 2, 3, 4, 5, 7]], a[:, [0, 2, 3, 4, 5, 7]])
+    torch.testing.assert_close(item["semantic_indices"], present_item["semantic_indices"].flip(-2))

@@ -109,6 +109,8 @@ class BEVerseDataset(torch.utils.data.Dataset):
         seed: seed of the augmentation RNG (per process); None = OS entropy.
         train_resize_lim: override of ``config.train_resize_lim`` (factor on the stored image).
         filter_empty_gt: in training, replace items without detection boxes (mmdet3d ``filter_empty_gt``).
+        eval_bev_aug: the BEV augmentation of evaluation items (identity by default): a fixed mirror lets a probe
+            ask what the model predicts in a mirrored world (inputs, labels and ``aug_transform`` all mirrored).
         index: read the tables through the memory-mapped index (:mod:`beverse.data.index`, built on first use);
             False = the plain in-memory reader; None = the index unless ``$BEVERSE_NO_INDEX=1``.
         index_dir: parent folder of the index (default: beside the tables, else the user cache;
@@ -119,7 +121,7 @@ class BEVerseDataset(torch.utils.data.Dataset):
     def __init__(self, dataroot: str | Path, version: str, config: BEVerseConfig, split: str | None = None,
                  train: bool = False, *, seed: int | None = None,
                  train_resize_lim: tuple[float, float] | None = None, filter_empty_gt: bool = True,
-                 depth_targets: bool = False, index: bool | None = None,
+                 depth_targets: bool = False, eval_bev_aug: BevAug = BevAug(), index: bool | None = None,
                  index_dir: str | Path | None = None, info_cache: int = INFO_CACHE) -> None:
         self.dataroot = Path(dataroot)
         self.version = version
@@ -127,6 +129,7 @@ class BEVerseDataset(torch.utils.data.Dataset):
         self.train = train
         self.filter_empty_gt = filter_empty_gt
         self.depth_targets = depth_targets
+        self.eval_bev_aug = eval_bev_aug
         self.tables = open_tables(self.dataroot, version, index=index, index_dir=index_dir)
         self.maps = MapStore(self.dataroot)
         self.camera_names: tuple[str, ...] = CAMERA_NAMES
@@ -409,7 +412,7 @@ class BEVerseDataset(torch.utils.data.Dataset):
     def _build(self, index: int) -> dict[str, Any]:
         window = self.window(index)
         present = self.info(index)
-        bev = sample_bev_aug(self._generator()) if self.train else BevAug()
+        bev = sample_bev_aug(self._generator()) if self.train else self.eval_bev_aug
         a = bev_aug_matrix(bev)
         a_t = torch.from_numpy(a).to(torch.float32)
 
