@@ -167,11 +167,11 @@ def render(r: dict[str, Any]) -> str:
     keys = [k for k in ("raw", "deduplicated", "gt") if k in r]
     rows = [[k, r[k]["mean"], r[k]["max_jump"], r[k]["median_jump"]] for k in keys]
     weights = r["checkpoint"] or "random weights (no checkpoint given or found)"
-    temporal = "" if r.get("temporal", True) else ", temporal off (present frame repeated)"
+    switches = "" if r.get("temporal", True) else ", temporal off (present frame repeated)"
     if r.get("mirror", "none") != "none":
-        temporal += f", inputs and GT mirrored ({r['mirror']} -> -{r['mirror']})"
+        switches += f", inputs and GT mirrored ({r['mirror']} -> -{r['mirror']})"
     return (f"bench boxes: {r['config']} ({weights}) on {r['scene']}, {len(r['keyframes'])} keyframes, "
-            f"score >= {r['score']}{temporal}\n"
+            f"score >= {r['score']}{switches}\n"
             + table(["boxes", "mean per keyframe", "largest jump", "median jump"], rows) + "\n"
             + f"boxes on the ego car, all keyframes: {r['on_ego']['raw']} raw, {r['on_ego']['deduplicated']} "
             "de-duplicated\n" + _render_velocity(r))
