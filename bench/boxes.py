@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     checkpoint = default_checkpoint(args)
     loaded = load_model(args.config, checkpoint, "cpu", "fp32")
-    mirror = getattr(args, "mirror", "none")
+    mirror = args.mirror
     dataset = BEVerseDataset(args.dataroot, args.version, loaded.model.cfg, split=None, train=False,
                              eval_bev_aug=BevAug(flip_vertical=mirror == "x", flip_horizontal=mirror == "y"))
     source = DatasetView(dataset)
@@ -133,7 +133,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     on = DisplayDedupConfig(enabled=True)
     rows = []
     pairs: list[tuple[float, float, int, float]] = []
-    request = FrameRequest(temporal=not getattr(args, "no_temporal", False))
+    request = FrameRequest(temporal=not args.no_temporal)
     try:
         for token in scene.sample_tokens[: 2 if args.quick else args.keyframes]:
             f = pipe.frame(token, request)

@@ -193,12 +193,20 @@ def test_bench_boxes_quick():
         assert v["gt_speed_median"] > 1.0 and 0.0 <= v["share_predicted_moving"] <= 1.0
 
 
-def test_bench_boxes_no_temporal_asks_the_pipeline_for_the_temporal_off_frames(monkeypatch):
-    """``--no-temporal`` is the studio's switch: every keyframe is requested with temporal fusion off."""
+def _boxes_args(*argv: str):
+    """``beverse bench boxes`` arguments parsed by the bench's own parser (for in-process runs)."""
     import argparse
 
-    from bench import boxes
     from bench.cli import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return parser.parse_args(["boxes", *argv])
+
+
+def test_bench_boxes_no_temporal_asks_the_pipeline_for_the_temporal_off_frames(monkeypatch):
+    """``--no-temporal`` is the studio's switch: every keyframe is requested with temporal fusion off."""
+    from bench import boxes
     from viewers.pipeline import FramePipeline
 
     requests = []
@@ -209,23 +217,16 @@ def test_bench_boxes_no_temporal_asks_the_pipeline_for_the_temporal_off_frames(m
         return frame(self, token, request, *a, **kw)
 
     monkeypatch.setattr(FramePipeline, "frame", recording)
-    parser = argparse.ArgumentParser()
-    add_arguments(parser)
-    res = boxes.run(parser.parse_args(["boxes", "--quick", "--scene", "scene-0103", "--no-temporal"]))
+    res = boxes.run(_boxes_args("--quick", "--scene", "scene-0103", "--no-temporal"))
     assert res["temporal"] is False and len(res["keyframes"]) == 2
     assert [r.temporal for r in requests] == [False, False] and all(r.align for r in requests)
 
 
 def test_bench_boxes_mirror_mirrors_the_inputs_and_their_gt():
-    import argparse
-
     from bench import boxes
-    from bench.cli import add_arguments
 
-    parser = argparse.ArgumentParser()
-    add_arguments(parser)
-    argv = ["boxes", "--quick", "--scene", "scene-0103", "--no-temporal"]
-    plain, mirrored = (boxes.run(parser.parse_args(argv + extra)) for extra in ([], ["--mirror", "y"]))
+    argv = ["--quick", "--scene", "scene-0103", "--no-temporal"]
+    plain, mirrored = (boxes.run(_boxes_args(*argv, *extra)) for extra in ([], ["--mirror", "y"]))
     assert plain["mirror"] == "none" and mirrored["mirror"] == "y"
     assert [r["gt"] for r in mirrored["keyframes"]] == [r["gt"] for r in plain["keyframes"]]  # GT mirrored, kept
     assert "mirrored (y -> -y)" in boxes.render(mirrored)

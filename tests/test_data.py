@@ -788,7 +788,7 @@ def test_sample_info_cache_is_a_bounded_lru(dataroot):
     assert len(big._infos) == len(big)
 
 
-def test_eval_bev_aug_mirrors_the_whole_item(dataroot, dataset, present_item):
+def test_eval_bev_aug_mirrors_the_whole_item(dataroot, present_item):
     """A fixed evaluation mirror (y -> -y): boxes, velocities, extrinsics and the BEV map mirrored together, the
     images untouched, and ``aug_transform`` says so."""
     from beverse.data.augmentation import BevAug

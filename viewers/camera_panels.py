@@ -24,8 +24,6 @@ def draw_boxes(image: np.ndarray, boxes: Boxes, cam_to_ego: np.ndarray, intrinsi
     from viewers import legend as lg  # legend reads this module's constants
 
     out = np.ascontiguousarray(image.copy())
-    if not len(boxes):
-        return out
     segs, owner = projected_box_segments(boxes.centers, boxes.sizes, boxes.yaw, cam_to_ego, intrinsic,
                                          image.shape[:2])
     if gt:
