@@ -15,6 +15,11 @@ mirrors every input along that BEV axis at test time, the GT with it (a mirrored
 the road): a velocity read from motion keeps its direction (cosine +1), one read from the side of the road turns
 around (cosine -1).
 
+Headings (the turned and reversed boxes): every GT box whose class has an orientation (all but traffic cones, as the
+nuScenes metric) is matched the same way (any speed); the result gives the heading error of those pairs in degrees
+(median, share within ``HEADING_RIGHT_DEG`` and share turned around, more than ``180 - HEADING_RIGHT_DEG``), per
+class. A barrier's heading is taken modulo 180 degrees (the nuScenes orientation period of barriers).
+
 Boxes on the ego car (the "bus on the ego" defect): shown boxes whose BEV footprint overlaps the ego car the viewers
 draw (:mod:`viewers.ego_car`: 4.6 x 1.9 m, rear 1.0 m behind the ego origin), raw and de-duplicated, per keyframe.
 """
@@ -65,6 +70,47 @@ def velocity_pairs(pred: Any, gt: Any, score: float) -> list[tuple[float, float,
             g, p = float(np.linalg.norm(gt.velocity[i])), float(np.linalg.norm(pred.velocity[j]))
             cos = float(np.dot(gt.velocity[i], pred.velocity[j]) / (g * p)) if p > 0 else 0.0
             out.append((g, p, int(gt.labels[i]), cos))
+    return out
+
+
+HEADING_RIGHT_DEG = 30.0
+"""A heading error below this (degrees) counts as right; above 180 minus it, as turned around."""
+NO_HEADING = ("traffic_cone",)
+"""Classes without an orientation (the nuScenes metric ignores their yaw)."""
+HALF_TURN = ("barrier",)
+"""Classes whose heading is taken modulo 180 degrees (nuScenes orientation period pi)."""
+
+
+def heading_pairs(pred: Any, gt: Any, score: float) -> list[tuple[float, int]]:
+    """(heading error in degrees, class id) for every GT box of ``gt`` whose class has an orientation that has a
+    prediction of ``pred`` (score >= ``score``, same class, BEV centre within :data:`MATCH_M`; the highest-scored
+    one). The error is the absolute yaw difference wrapped to [0, 180] (to [0, 90] for :data:`HALF_TURN` classes)."""
+    pred = pred.above(score)
+    out = []
+    for i in range(len(gt)):
+        name = CLASS_NAMES[int(gt.labels[i])]
+        if name in NO_HEADING:
+            continue
+        cand = np.flatnonzero((pred.labels == gt.labels[i])
+                              & (np.linalg.norm(pred.centers[:, :2] - gt.centers[i, :2], axis=1) <= MATCH_M))
+        if len(cand):
+            j = cand[np.argmax(pred.scores[cand])]
+            period = 180.0 if name in HALF_TURN else 360.0
+            d = abs(float(np.degrees(pred.yaw[j] - gt.yaw[i]))) % period
+            out.append((min(d, period - d), int(gt.labels[i])))
+    return out
+
+
+def _headings(pairs: list[tuple[float, int]], by_class: bool = True) -> dict[str, Any]:
+    if not pairs:
+        return {"matched": 0}
+    err = np.asarray([e for e, _ in pairs])
+    out: dict[str, Any] = {"matched": len(pairs), "error_deg_median": float(np.median(err)),
+                           "share_right": float(np.mean(err < HEADING_RIGHT_DEG)),
+                           "share_turned_around": float(np.mean(err > 180.0 - HEADING_RIGHT_DEG))}
+    if by_class:
+        out["by_class"] = {CLASS_NAMES[k]: _headings([q for q in pairs if q[1] == k], by_class=False)
+                           for k in sorted({q[1] for q in pairs})}
     return out
 
 
@@ -133,6 +179,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     on = DisplayDedupConfig(enabled=True)
     rows = []
     pairs: list[tuple[float, float, int, float]] = []
+    headings: list[tuple[float, int]] = []
     request = FrameRequest(temporal=not args.no_temporal)
     try:
         for token in scene.sample_tokens[: 2 if args.quick else args.keyframes]:
@@ -145,6 +192,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             shown = Boxes.from_bottom_boxes(deduped.boxes.numpy(), deduped.labels.numpy(), deduped.scores.numpy())
             if f.gt_boxes is not None:
                 pairs += velocity_pairs(shown, f.gt_boxes, args.score)
+                headings += heading_pairs(shown, f.gt_boxes, args.score)
             rows.append({"keyframe": f.index_in_scene, "raw": int((b.scores >= args.score).sum()),
                          "deduplicated": int((deduped.scores >= args.score).sum()),
                          "gt": None if f.gt_boxes is None else len(f.gt_boxes),
@@ -155,7 +203,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "bench": "boxes", "config": args.config, "checkpoint": None if checkpoint is None else str(checkpoint),
         "scene": scene.name, "score": args.score, "temporal": request.temporal, "mirror": mirror, "keyframes": rows,
         "raw": _jumps([r["raw"] for r in rows]), "deduplicated": _jumps([r["deduplicated"] for r in rows]),
-        "velocity": _velocities(pairs), "machine": machine(),
+        "velocity": _velocities(pairs), "heading": _headings(headings), "machine": machine(),
         "on_ego": {k: sum(r[f"{k}_on_ego"] for r in rows) for k in ("raw", "deduplicated")},
     }
     if all(r["gt"] is not None for r in rows):
@@ -174,7 +222,7 @@ def render(r: dict[str, Any]) -> str:
             f"score >= {r['score']}{switches}\n"
             + table(["boxes", "mean per keyframe", "largest jump", "median jump"], rows) + "\n"
             + f"boxes on the ego car, all keyframes: {r['on_ego']['raw']} raw, {r['on_ego']['deduplicated']} "
-            "de-duplicated\n" + _render_velocity(r))
+            "de-duplicated\n" + _render_velocity(r) + "\n" + _render_heading(r))
 
 
 def _render_velocity(r: dict[str, Any]) -> str:
@@ -188,6 +236,18 @@ def _render_velocity(r: dict[str, Any]) -> str:
                 f"\n  {name}: {c['matched_moving']} matched, GT {c['gt_speed_median']:.2f} m/s, predicted "
                 f"{c['pred_speed_median']:.2f}, {100 * c['share_predicted_moving']:.0f} % moving{_cosine(c)}"
                 for name, c in v["by_class"].items()))
+
+
+def _render_heading(r: dict[str, Any]) -> str:
+    h = r["heading"]
+    if not h["matched"]:
+        return f"heading: no GT box with an orientation has a shown prediction within {MATCH_M} m"
+
+    def line(c: dict[str, Any]) -> str:
+        return (f"median error {c['error_deg_median']:.0f} deg, {100 * c['share_right']:.0f} % within "
+                f"{HEADING_RIGHT_DEG:.0f} deg, {100 * c['share_turned_around']:.0f} % turned around")
+    return (f"heading: {h['matched']} GT boxes with a shown prediction within {MATCH_M} m: {line(h)}"
+            + "".join(f"\n  {name}: {c['matched']} matched, {line(c)}" for name, c in h["by_class"].items()))
 
 
 def _cosine(v: dict[str, Any]) -> str:

@@ -191,6 +191,10 @@ def test_bench_boxes_quick():
     assert v["matched_moving"] >= 0
     if v["matched_moving"]:
         assert v["gt_speed_median"] > 1.0 and 0.0 <= v["share_predicted_moving"] <= 1.0
+    h = res["heading"]
+    assert h["matched"] > 0 and sum(c["matched"] for c in h["by_class"].values()) == h["matched"]
+    assert 0.0 <= h["error_deg_median"] <= 180.0 and h["share_right"] + h["share_turned_around"] <= 1.0
+    assert "traffic_cone" not in h["by_class"]
 
 
 def _boxes_args(*argv: str):
@@ -251,6 +255,43 @@ def test_velocity_pairs_match_moving_gt_to_the_best_shown_box_of_its_class():
     assert [p[:3] for p in pairs] == [(5.0, 10.0, 0), (2.0, pytest.approx(1.5), 8)]
     assert [p[3] for p in pairs] == [pytest.approx(1.0), pytest.approx(0.6)]
     assert [p[:3] for p in velocity_pairs(pred, gt, 0.45)] == [(5.0, 10.0, 0)]  # the pedestrian's box: below 0.45
+
+
+def test_heading_pairs_wrap_the_yaw_error_and_skip_classes_without_orientation():
+    from bench.boxes import heading_pairs
+    from beverse.config import CLASS_NAMES
+    from viewers.frame import Boxes
+
+    car, barrier, cone = (CLASS_NAMES.index(n) for n in ("car", "barrier", "traffic_cone"))
+
+    def boxes(rows, labels, scores=None):  # rows: (x, y, yaw in degrees)
+        b9 = np.array([[x, y, 0, 4, 2, 1.5, np.radians(yaw), 0, 0] for x, y, yaw in rows], float).reshape(-1, 9)
+        return Boxes.from_bottom_boxes(b9, np.asarray(labels), None if scores is None else np.asarray(scores, float))
+
+    gt = boxes([(0, 0, 170), (10, 0, 10), (20, 0, 0), (30, 0, 0), (40, 0, 0)], [car, car, barrier, cone, car])
+    pred = boxes([(0.5, 0, -170),   # 20 deg across the +-180 seam
+                  (1.0, 0, 90),     # lower score than the box above: not the match
+                  (10, 1, -170),    # 180 deg: turned around
+                  (20, 0, 175),     # a barrier: modulo 180, 5 deg
+                  (30, 0, 90),      # a cone: no orientation, not counted
+                  (42.5, 0, 0)],    # 2.5 m from the last car: too far
+                 [car, car, car, barrier, cone, car], [0.9, 0.5, 0.8, 0.7, 0.9, 0.9])
+    pairs = heading_pairs(pred, gt, 0.3)
+    assert [lab for _, lab in pairs] == [car, car, barrier]
+    assert [e for e, _ in pairs] == [pytest.approx(20.0, abs=1e-4), pytest.approx(180.0, abs=1e-4),
+                                     pytest.approx(5.0, abs=1e-4)]
+    assert [e for e, _ in heading_pairs(pred, gt, 0.85)] == [pytest.approx(20.0, abs=1e-4)]
+
+
+def test_heading_summary_counts_right_and_turned_around_per_class():
+    from bench.boxes import _headings
+
+    h = _headings([(10.0, 0), (175.0, 0), (90.0, 0), (5.0, 9)])
+    assert h["matched"] == 4 and h["share_right"] == 0.5 and h["share_turned_around"] == 0.25
+    assert h["error_deg_median"] == pytest.approx(50.0)
+    assert h["by_class"]["car"] == {"matched": 3, "error_deg_median": 90.0, "share_right": pytest.approx(1 / 3),
+                                    "share_turned_around": pytest.approx(1 / 3)}
+    assert _headings([]) == {"matched": 0}
 
 
 def test_velocity_summary_takes_the_direction_over_the_boxes_predicted_moving():
