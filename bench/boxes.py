@@ -55,6 +55,14 @@ MATCH_M = 2.0
 """Largest centre distance (m, BEV) of a prediction matched to a GT box."""
 
 
+def _match(pred: Any, gt: Any, i: int) -> int | None:
+    """Index of the highest-scored box of ``pred`` of GT box ``i``'s class whose BEV centre is within
+    :data:`MATCH_M` of it, or None."""
+    cand = np.flatnonzero((pred.labels == gt.labels[i])
+                          & (np.linalg.norm(pred.centers[:, :2] - gt.centers[i, :2], axis=1) <= MATCH_M))
+    return int(cand[np.argmax(pred.scores[cand])]) if len(cand) else None
+
+
 def velocity_pairs(pred: Any, gt: Any, score: float) -> list[tuple[float, float, int, float]]:
     """(GT speed, predicted speed, class id, direction cosine), speeds in m/s, for every GT box of ``gt`` moving
     faster than :data:`MOVING_MPS` that has a prediction of ``pred`` (score >= ``score``, same class, BEV centre
@@ -63,10 +71,8 @@ def velocity_pairs(pred: Any, gt: Any, score: float) -> list[tuple[float, float,
     pred = pred.above(score)
     out = []
     for i in np.flatnonzero(np.linalg.norm(gt.velocity, axis=1) > MOVING_MPS):
-        cand = np.flatnonzero((pred.labels == gt.labels[i])
-                              & (np.linalg.norm(pred.centers[:, :2] - gt.centers[i, :2], axis=1) <= MATCH_M))
-        if len(cand):
-            j = cand[np.argmax(pred.scores[cand])]
+        j = _match(pred, gt, i)
+        if j is not None:
             g, p = float(np.linalg.norm(gt.velocity[i])), float(np.linalg.norm(pred.velocity[j]))
             cos = float(np.dot(gt.velocity[i], pred.velocity[j]) / (g * p)) if p > 0 else 0.0
             out.append((g, p, int(gt.labels[i]), cos))
@@ -91,10 +97,8 @@ def heading_pairs(pred: Any, gt: Any, score: float) -> list[tuple[float, int]]:
         name = CLASS_NAMES[int(gt.labels[i])]
         if name in NO_HEADING:
             continue
-        cand = np.flatnonzero((pred.labels == gt.labels[i])
-                              & (np.linalg.norm(pred.centers[:, :2] - gt.centers[i, :2], axis=1) <= MATCH_M))
-        if len(cand):
-            j = cand[np.argmax(pred.scores[cand])]
+        j = _match(pred, gt, i)
+        if j is not None:
             period = 180.0 if name in HALF_TURN else 360.0
             d = abs(float(np.degrees(pred.yaw[j] - gt.yaw[i]))) % period
             out.append((min(d, period - d), int(gt.labels[i])))
