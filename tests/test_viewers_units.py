@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,8 +20,8 @@ from viewers.depth import PixelOutsideImage, entropy, expected_depth, pixel_cell
 from viewers.ego_car import ego_car_glb
 from viewers.frame import Boxes
 from viewers.frame_builder import cam_to_ego_matrix, network_intrinsic
-from viewers.geometry3d import (box_corners, matrix_to_wxyz, project_to_image, projected_box_segments,
-                                yaw_quaternion_wxyz)
+from viewers.geometry3d import (box_corners, front_centers, front_direction, matrix_to_wxyz, project_to_image,
+                                projected_box_segments, yaw_quaternion_wxyz)
 from viewers.viser_scene import rgba_layer, velocity_segments
 from viewers.frame import BevLayer
 
@@ -33,6 +34,40 @@ def test_box_corners_clockwise_yaw():
     assert np.allclose(c[:, 2].min(), -0.5) and np.allclose(c[:, 2].max(), 0.5)
     q = yaw_quaternion_wxyz(np.array([math.pi / 2]))[0]  # rotation by -90 deg about z
     assert np.allclose(q, [math.cos(-math.pi / 4), 0, 0, math.sin(-math.pi / 4)], atol=1e-6)
+
+
+def test_front_direction_is_the_minus_y_size_face():
+    """Clockwise yaw a faces (-sin a, -cos a): yaw -pi/2 faces +x (nuScenes yaw 0), yaw 0 faces -y."""
+    d = front_direction(np.array([-math.pi / 2, 0.0, math.pi / 2]))
+    assert np.allclose(d, [[1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]], atol=1e-12)
+    f = front_centers(np.array([[1.0, 2.0, 0.5]]), np.array([[2.0, 4.6, 1.5]]), np.array([-math.pi / 2]))
+    assert np.allclose(f, [[1.0 + 2.3, 2.0]])
+    c = box_corners(np.array([[1.0, 2.0, 0.5]]), np.array([[2.0, 4.6, 1.5]]), np.array([-math.pi / 2]))[0, :4, :2]
+    assert np.allclose(f[0], (c[0] + c[1]) / 2, atol=1e-5)  # the middle of the box frame's -y bottom edge
+
+
+def test_moving_gt_objects_move_towards_their_front():
+    """On the embedded sample scenes the GT vehicles faster than 1 m/s move where :func:`front_direction` points,
+    without and with the training BEV augmentation (rotation, scale, flips). (Pedestrians are left out: the synthetic
+    world turns them on the spot, so their heading and centred-difference velocity can differ.)"""
+    from beverse.config import CLASS_NAMES, get_config
+    from beverse.data.dataset import BEVerseDataset
+    from beverse.data.versions import resolve_version
+
+    root = Path(__file__).resolve().parents[1] / "sample_data"
+    cosines = []
+    for train in (False, True):
+        ds = BEVerseDataset(root, resolve_version(root), get_config("nano"), split=None, train=train, seed=3)
+        for i in range(0, len(ds), 16):
+            item = ds[i]
+            b = item["gt_boxes"].numpy().astype(np.float64)
+            v = b[:, 7:9]
+            vehicle = np.isin(item["gt_labels"].numpy(), [CLASS_NAMES.index(n) for n in ("car", "truck", "bus")])
+            moving = (np.linalg.norm(v, axis=1) > 1.0) & vehicle
+            u = v[moving] / np.linalg.norm(v[moving], axis=1, keepdims=True)
+            cosines += list((front_direction(b[moving, 6]) * u).sum(1))
+    assert len(cosines) > 20
+    assert np.median(cosines) > 0.99 and np.quantile(cosines, 0.1) > 0.7
 
 
 def test_bottom_boxes_to_gravity_centres():

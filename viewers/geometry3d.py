@@ -1,7 +1,9 @@
 """Small numpy geometry for drawing: box corners and edges, yaw quaternions, camera projection, BEV cell centres.
 
 Ego frame: x forward, y left, z up. Box yaw is the clockwise convention of docs/PAPER_TO_CODE.md §2: a box with yaw ``a`` has its
-``x_size`` edge along ``(cos a, -sin a)``, i.e. its heading in the usual counter-clockwise sense is ``-a``.
+``x_size`` edge along ``(cos a, -sin a)`` (the box frame is turned by ``-a`` counter-clockwise) and its ``y_size``
+edge (a vehicle's length) along ``(sin a, cos a)``. The object faces ``(-sin a, -cos a)``, the box frame's -y: its
+counter-clockwise heading is ``-a - pi/2``, the nuScenes yaw (:func:`front_direction`).
 """
 from __future__ import annotations
 
@@ -18,9 +20,24 @@ BOX_EDGES: np.ndarray = np.array([
 """The 12 edges of the corner order of :func:`box_corners`."""
 
 
-def heading(yaw: np.ndarray) -> np.ndarray:
-    """Counter-clockwise heading angle (rad) of clockwise-convention yaws."""
+def box_frame_angle(yaw: np.ndarray) -> np.ndarray:
+    """Counter-clockwise angle (rad) of the box frame (its ``x_size`` axis) of clockwise-convention yaws."""
     return -np.asarray(yaw, dtype=np.float64)
+
+
+def front_direction(yaw: np.ndarray) -> np.ndarray:
+    """``[n]`` clockwise yaws -> ``[n, 2]`` BEV unit vectors the objects face (move along when driving forward):
+    ``(-sin a, -cos a)``, the box frame's -y (the mmdet3d 0.17 convention; nuScenes yaw = ``-a - pi/2``)."""
+    a = np.asarray(yaw, dtype=np.float64).reshape(-1)
+    return np.stack([-np.sin(a), -np.cos(a)], -1)
+
+
+def front_centers(centers: np.ndarray, sizes: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """BEV centres ``[n, 2]`` of the front faces of boxes (gravity centres ``[n, 3]``, sizes ``[n, 3]``, clockwise
+    yaw ``[n]``): half the ``y_size`` ahead of the centre along :func:`front_direction`."""
+    c = np.asarray(centers, np.float64).reshape(-1, 3)[:, :2]
+    half = np.asarray(sizes, np.float64).reshape(-1, 3)[:, 1:2] / 2.0
+    return c + front_direction(yaw) * half
 
 
 def rotation_z(angle: np.ndarray) -> np.ndarray:
@@ -40,7 +57,7 @@ def box_corners(centers: np.ndarray, sizes: np.ndarray, yaw: np.ndarray) -> np.n
     unit = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
                      [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=np.float64) * 0.5
     local = unit[None] * np.asarray(sizes, np.float64).reshape(-1, 1, 3)
-    rot = rotation_z(heading(yaw))
+    rot = rotation_z(box_frame_angle(yaw))
     return (local @ rot.transpose(0, 2, 1) + np.asarray(centers, np.float64).reshape(-1, 1, 3)).astype(np.float32)
 
 
@@ -52,7 +69,7 @@ def box_edge_segments(centers: np.ndarray, sizes: np.ndarray, yaw: np.ndarray) -
 
 def yaw_quaternion_wxyz(yaw: np.ndarray) -> np.ndarray:
     """``[n]`` clockwise yaws -> ``[n, 4]`` (w, x, y, z) rotations about +z (viser order)."""
-    h = heading(yaw).reshape(-1)
+    h = box_frame_angle(yaw).reshape(-1)
     return np.stack([np.cos(h / 2), np.zeros_like(h), np.zeros_like(h), np.sin(h / 2)], -1).astype(np.float32)
 
 

@@ -39,7 +39,7 @@ from viewers import legend as lg
 from viewers.camera_panels import draw_gt_and_predictions
 from viewers.colors import class_colors
 from viewers.frame import BevLayer, Boxes, CameraView, StudioFrame
-from viewers.geometry3d import box_corners
+from viewers.geometry3d import box_corners, front_centers
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 BACKGROUND = (255, 255, 255)
@@ -234,14 +234,15 @@ def topdown_render(frame: StudioFrame, pred: Boxes, gt: Boxes | None, size: int,
         dashes, downer = lg.dashed_segments(segs, dash * 1.5, dgap * 1.5, owner=owner)
         for (a, b), c in zip(dashes, lg.gt_class_colors(gt.labels[downer]) if len(downer) else []):
             _line(img, view.px(a), view.px(b), c, 2)
-    # predictions, solid, with a heading tick from the centre to the front edge
+    # predictions, solid, with a heading tick from the centre to the front face
     if len(pred):
         fp = _footprints(pred)
+        fronts = front_centers(pred.centers, pred.sizes, pred.yaw)
         cols = class_colors(pred.labels)
         for i in range(len(pred)):
             poly = view.px(fp[i]).round().astype(np.int32)
             c = tuple(int(v) for v in cols[i])
-            front = (fp[i, 1] + fp[i, 2]) / 2.0
+            front = fronts[i]
             # a light halo first: dark class colours (traffic cone, pedestrian) stay visible on the dark ground
             cv2.polylines(img, [poly], True, HALO, 4, cv2.LINE_AA)
             _line(img, view.px(pred.centers[i, :2]), view.px(front), HALO, 4)
@@ -345,7 +346,8 @@ def frame_legends(frame: StudioFrame) -> list[lg.Legend]:
 HOW_TO_READ: tuple[str, ...] = (
     "How to read this picture",
     "Solid boxes: objects the model detected; dashed: the ground truth.",
-    "Top-down: the same boxes from above, the ego car (white) in the centre, the predicted map beneath.",
+    "Top-down: the same boxes from above (a line from the centre marks the front), the ego car (white) in the "
+    "centre, the predicted map beneath.",
     "Heatmap: where object centres are likely (red = sure).",
     "Map: lane dividers, crossings, road edges the model drew; vs GT: green right, red extra, blue missed.",
     "Motion: objects predicted to move, with their tracks into the future.",
