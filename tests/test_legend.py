@@ -364,7 +364,7 @@ def test_gt_boxes_in_camera_panels_are_dashed_in_the_gt_class_colour():
     np.testing.assert_array_equal(panel[:, :cam.image.shape[1]], dashed)
 
 
-def test_viser_gt_wireframes_are_dashes_of_the_box_edges():
+def test_viser_gt_wireframes_are_dashes_of_the_box_edges_and_front_mark():
     from viewers.viser_scene import gt_box_dashes
 
     box = Boxes(np.array([[0.0, 0.0, 1.0]], np.float32), np.array([[4.0, 2.0, 2.0]], np.float32),
@@ -373,9 +373,10 @@ def test_viser_gt_wireframes_are_dashes_of_the_box_edges():
     dash, gap = L.GT_DASH_M
     lengths = np.linalg.norm(dashes[:, 1] - dashes[:, 0], axis=1)
     assert (owner == 0).all() and lengths.max() <= dash + 1e-5
-    # 4 edges of 4 m, 8 of 2 m: a 4 m edge holds 4 whole dashes (period 1 m), a 2 m edge 2
-    assert len(dashes) == 4 * 4 + 8 * 2
-    assert abs(lengths.sum() - (4 * 4 + 8 * 2) * dash) < 1e-4
+    # 4 edges of 4 m, 8 of 2 m and the 1 m front mark (half the y_size): a 4 m edge holds 4 whole dashes (period
+    # 1 m), a 2 m edge 2, the mark 1
+    assert len(dashes) == 4 * 4 + 8 * 2 + 1
+    assert abs(lengths.sum() - (4 * 4 + 8 * 2 + 1) * dash) < 1e-4
 
 
 def test_frustum_click_finds_the_clicked_pixel():

@@ -125,6 +125,10 @@ def test_boxes_carry_class_ids_and_few_readable_labels(rrd, frames):
     ids = _values(rows["/world/ego/pred_boxes"], "Boxes3D:class_ids")
     labels = _values(rows["/world/ego/pred_boxes"], "Boxes3D:labels")
     assert _values(rows["/world/ego/pred_boxes"], "Boxes3D:show_labels") == [[False]] * 2
+    # one front mark per box, coloured by the same class ids (the pred annotation context)
+    assert _values(rows["/world/ego/pred_fronts"], "LineStrips3D:class_ids") == ids
+    assert [len(v) for v in _values(rows["/world/ego/pred_fronts"], "LineStrips3D:strips")] == [len(v) for v in ids]
+    assert _context(rows, "/world/ego/pred_fronts") == _context(rows, "/world/ego/pred_boxes")
     for f, got_ids, got_labels in zip(frames, ids, labels):
         pred = f.pred_boxes.above(THRESHOLD)
         assert got_ids == [int(v) for v in pred.labels]

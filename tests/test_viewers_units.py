@@ -20,7 +20,8 @@ from viewers.depth import PixelOutsideImage, entropy, expected_depth, pixel_cell
 from viewers.ego_car import ego_car_glb
 from viewers.frame import Boxes
 from viewers.frame_builder import cam_to_ego_matrix, network_intrinsic
-from viewers.geometry3d import (box_corners, front_centers, front_direction, matrix_to_wxyz, project_to_image,
+from viewers.geometry3d import (WIREFRAME_SEGMENTS, box_corners, box_front_segments, box_wireframe_segments,
+                                front_centers, front_direction, matrix_to_wxyz, project_to_image,
                                 projected_box_segments, yaw_quaternion_wxyz)
 from viewers.viser_scene import rgba_layer, velocity_segments
 from viewers.frame import BevLayer
@@ -44,6 +45,16 @@ def test_front_direction_is_the_minus_y_size_face():
     assert np.allclose(f, [[1.0 + 2.3, 2.0]])
     c = box_corners(np.array([[1.0, 2.0, 0.5]]), np.array([[2.0, 4.6, 1.5]]), np.array([-math.pi / 2]))[0, :4, :2]
     assert np.allclose(f[0], (c[0] + c[1]) / 2, atol=1e-5)  # the middle of the box frame's -y bottom edge
+
+
+def test_front_mark_runs_on_the_top_face_from_the_centre_to_the_front_edge():
+    c, sz = np.array([[1.0, 2.0, 0.5], [0.0, 0.0, 1.0]]), np.array([[2.0, 4.6, 1.5], [1.0, 1.0, 2.0]])
+    seg = box_front_segments(c, sz, np.array([-math.pi / 2, 0.0]))
+    assert np.allclose(seg[0], [[1.0, 2.0, 1.25], [3.3, 2.0, 1.25]], atol=1e-6)  # faces +x, 2.3 m ahead
+    assert np.allclose(seg[1], [[0.0, 0.0, 2.0], [0.0, -0.5, 2.0]], atol=1e-6)   # faces -y
+    wire = box_wireframe_segments(c, sz, np.array([-math.pi / 2, 0.0]))
+    assert wire.shape == (2 * WIREFRAME_SEGMENTS, 2, 3)
+    assert np.allclose(wire[WIREFRAME_SEGMENTS - 1], seg[0]) and np.allclose(wire[-1], seg[1])
 
 
 def test_moving_gt_objects_move_towards_their_front():

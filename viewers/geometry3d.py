@@ -67,6 +67,29 @@ def box_edge_segments(centers: np.ndarray, sizes: np.ndarray, yaw: np.ndarray) -
     return corners[:, BOX_EDGES].reshape(-1, 2, 3)
 
 
+def box_front_segments(centers: np.ndarray, sizes: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """The front mark of ``n`` boxes: segments ``[n, 2, 3]`` on the top face, from its centre to the middle of its
+    front edge (:func:`front_centers`; drawn on top so that ground layers never hide it)."""
+    c = np.asarray(centers, np.float64).reshape(-1, 3)
+    top = c[:, 2:3] + np.asarray(sizes, np.float64).reshape(-1, 3)[:, 2:3] / 2.0
+    start = np.concatenate([c[:, :2], top], 1)
+    end = np.concatenate([front_centers(centers, sizes, yaw), top], 1)
+    return np.stack([start, end], 1).astype(np.float32)
+
+
+def box_wireframe_segments(centers: np.ndarray, sizes: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """The 12 edges and the front mark of ``n`` boxes, box by box: segments ``[n * 13, 2, 3]``
+    (:func:`box_edge_segments`, :func:`box_front_segments`)."""
+    n = np.asarray(centers).reshape(-1, 3).shape[0]
+    edges = box_edge_segments(centers, sizes, yaw).reshape(n, 12, 2, 3)
+    front = box_front_segments(centers, sizes, yaw).reshape(n, 1, 2, 3)
+    return np.concatenate([edges, front], 1).reshape(-1, 2, 3)
+
+
+WIREFRAME_SEGMENTS = 13
+"""Segments per box of :func:`box_wireframe_segments`."""
+
+
 def yaw_quaternion_wxyz(yaw: np.ndarray) -> np.ndarray:
     """``[n]`` clockwise yaws -> ``[n, 4]`` (w, x, y, z) rotations about +z (viser order)."""
     h = box_frame_angle(yaw).reshape(-1)

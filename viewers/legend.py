@@ -300,10 +300,10 @@ def all_legends(max_depth: float = MAX_DEPTH, max_entropy: float = MAX_ENTROPY,
     fg = tuple(int(v) for v in bev_layers.segmentation_rgb(np.ones((1, 1), bool))[0, 0])
     out = [
         Legend("pred_boxes", "predicted boxes (solid)", class_swatches(False),
-               note="class colour; label = class + score"),
+               note="class colour; label = class + score; line on top: the front"),
         Legend("pred_velocity", "velocity arrows (predicted)",
                note=f"class colour; 1 s of travel; none < {VELOCITY_ARROW_MIN_SPEED:g} m/s"),
-        Legend("gt_boxes", "GT boxes (dashed, lighter)", class_swatches(True), note="same hue as the class, lighter"),
+        Legend("gt_boxes", "GT boxes (dashed, lighter)", class_swatches(True), note="same hue as the class, lighter; line on top: the front"),
         Legend(BevLayer.DET_HEATMAP.value, "detection heatmap", bar=probability_bar("object centre"),
                note="max over classes"),
         Legend(BevLayer.MAP_PRED.value, "map prediction", map_swatches(), note="background transparent in 3D"),
@@ -607,7 +607,7 @@ def annotation_contexts(cameras: Sequence[str] | None = None) -> dict[str, objec
     from viewers.rerun_log import bev_entity, camera_entity
 
     pred, gt = box_annotation_context(False), box_annotation_context(True)
-    out: dict[str, object] = {"world/ego/pred_boxes": pred, "world/ego/gt_boxes": gt}
+    out: dict[str, object] = {"world/ego/pred_boxes": pred, "world/ego/pred_fronts": pred, "world/ego/gt_boxes": gt}
     for cam in (CAMERA_NAMES if cameras is None else cameras):
         out[f"{camera_entity(cam)}/pred_boxes"] = pred
         out[f"{camera_entity(cam)}/gt_boxes"] = gt

@@ -13,7 +13,8 @@ Entities (ego frame of the present keyframe, ``world`` is right-handed z-up, met
   image sits in its frustum in the 3D view; each camera's 2D view projects the 3D boxes itself, as rerun's
   nuScenes example does) with ``.../probe`` (the probed pixel);
 * ``world/ego/pred_boxes`` (Boxes3D, ``class_ids`` -> class colour and name, labels "car 0.62" shown on hover /
-  selection only), ``world/ego/pred_labels`` (Points3D: the labels of the top :data:`MAX_LABELS` boxes by score
+  selection only), ``world/ego/pred_fronts`` (LineStrips3D: the front mark of each, on its top face, from the centre
+  to the front edge), ``world/ego/pred_labels`` (Points3D: the labels of the top :data:`MAX_LABELS` boxes by score
   near the ego, never closer than 4 m to each other: :func:`viewers.legend.label_selection`),
   ``world/ego/gt_boxes`` (LineStrips3D: **dashed** wireframes in the **lighter** GT colour of the class, thinner;
   rerun draws no dashed lines, so the dashes are separate segments, :func:`viewers.legend.dashed_segments`),
@@ -53,7 +54,7 @@ from viewers.camera_panels import MAX_DEPTH, MAX_ENTROPY
 from viewers.colors import class_colors, colormap, instance_colors
 from viewers.ego_car import LENGTH as EGO_LENGTH, REAR_OVERHANG as EGO_REAR_OVERHANG, WIDTH as EGO_WIDTH, ego_car_glb
 from viewers.frame import TIME_LAYERS, BevImage, BevLayer, Boxes, CameraPart, StudioFrame, TaskLayer
-from viewers.geometry3d import box_edge_segments, yaw_quaternion_xyzw
+from viewers.geometry3d import WIREFRAME_SEGMENTS, box_front_segments, box_wireframe_segments, yaw_quaternion_xyzw
 from viewers.worst_frames import (FrameRow, MatchConfig, RowConfig, available_columns, camera_depth_error,
                                   depth_metrics_markdown, frame_row, worst_frames_markdown)
 
@@ -142,8 +143,8 @@ def horizon_seconds(step: int) -> float:
 def _camera_view(cam: str) -> rrb.Spatial2DView:
     # the 3D boxes (pred solid, GT dashed) are projected into the camera by rerun itself
     return rrb.Spatial2DView(name=camera_title(cam), origin=camera_entity(cam),
-                             contents=["$origin/**", "/world/ego/pred_boxes", "/world/ego/gt_boxes",
-                                       "/world/ego/pred_labels"])
+                             contents=["$origin/**", "/world/ego/pred_boxes", "/world/ego/pred_fronts",
+                                       "/world/ego/gt_boxes", "/world/ego/pred_labels"])
 
 
 def _bev_view(layer: BevLayer) -> rrb.Spatial2DView:
@@ -385,22 +386,27 @@ def log_camera_part(rec: rr.RecordingStream, part: CameraPart, fixed: dict[str, 
 
 
 def log_gt_boxes(rec: rr.RecordingStream, gt: Boxes) -> None:
-    """GT boxes: dashed wireframe segments, class ids (the GT annotation context: lighter colour, "GT car")."""
-    segs = box_edge_segments(gt.centers, gt.sizes, gt.yaw).reshape(-1, 2, 3)
-    dashes, owner = legend.dashed_segments(segs, *legend.GT_DASH_M, owner=np.repeat(np.arange(len(gt)), 12))
+    """GT boxes: dashed wireframe segments with the front mark, class ids (the GT annotation context: lighter
+    colour, "GT car")."""
+    segs = box_wireframe_segments(gt.centers, gt.sizes, gt.yaw)
+    dashes, owner = legend.dashed_segments(segs, *legend.GT_DASH_M,
+                                           owner=np.repeat(np.arange(len(gt)), WIREFRAME_SEGMENTS))
     rec.log("world/ego/gt_boxes", rr.LineStrips3D(dashes, class_ids=gt.labels[owner].astype(np.uint16),
                                                   radii=GT_LINE_RADIUS, show_labels=False))
 
 
 def log_pred_boxes(rec: rr.RecordingStream, pred: Boxes) -> None:
-    """Predicted boxes (already thresholded) at the current time: 3D wireframes (class ids, labels on hover),
-    the labels of the top boxes, velocity arrows, and their count."""
+    """Predicted boxes (already thresholded) at the current time: 3D wireframes (class ids, labels on hover), their
+    front marks, the labels of the top boxes, velocity arrows, and their count."""
     labels = [legend.box_label(int(l), float(s)) for l, s in zip(pred.labels, pred.scores)]
     rec.log("world/ego/pred_boxes", rr.Boxes3D(
         centers=pred.centers, half_sizes=pred.sizes / 2.0,
         quaternions=[rr.Quaternion(xyzw=q) for q in yaw_quaternion_xyzw(pred.yaw)],
         class_ids=pred.labels.astype(np.uint16), labels=labels, show_labels=False, radii=PRED_LINE_RADIUS,
         fill_mode="MajorWireframe"))
+    rec.log("world/ego/pred_fronts", rr.LineStrips3D(box_front_segments(pred.centers, pred.sizes, pred.yaw),
+                                                     class_ids=pred.labels.astype(np.uint16), radii=PRED_LINE_RADIUS,
+                                                     show_labels=False))
     keep = legend.label_selection(pred.centers, pred.scores, MAX_LABELS)
     tops = pred.centers[keep] + np.stack([np.zeros(len(keep)), np.zeros(len(keep)), pred.sizes[keep, 2] / 2], 1)
     rec.log("world/ego/pred_labels", rr.Points3D(tops.reshape(-1, 3), labels=[labels[i] for i in keep],

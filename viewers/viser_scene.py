@@ -28,7 +28,7 @@ from viewers import legend as lg
 from viewers.colors import class_colors, colormap, instance_colors
 from viewers.ego_car import ego_car_glb
 from viewers.frame import FRAME_LAYERS, TIME_LAYERS, BevLayer, Boxes, DepthProbe, StudioFrame
-from viewers.geometry3d import box_edge_segments, matrix_to_wxyz
+from viewers.geometry3d import WIREFRAME_SEGMENTS, box_wireframe_segments, matrix_to_wxyz
 
 CATEGORICAL_LAYERS = frozenset({BevLayer.MAP_PRED, BevLayer.MAP_GT, BevLayer.MAP_DIFF, BevLayer.MOTION_SEGMENTATION,
                                 BevLayer.MOTION_INSTANCES, BevLayer.MOTION_FLOW})
@@ -143,9 +143,10 @@ def _same(a: Any, b: Any) -> bool:
 
 
 def gt_box_dashes(gt: Boxes) -> tuple[np.ndarray, np.ndarray]:
-    """GT wireframes as dashes (:data:`viewers.legend.GT_DASH_M`): ``[m, 2, 3]`` ego metres and the box of each."""
-    segs = box_edge_segments(gt.centers, gt.sizes, gt.yaw).reshape(-1, 2, 3)
-    return lg.dashed_segments(segs, *lg.GT_DASH_M, owner=np.repeat(np.arange(len(gt)), 12))
+    """GT wireframes with their front marks as dashes (:data:`viewers.legend.GT_DASH_M`): ``[m, 2, 3]`` ego metres
+    and the box of each."""
+    segs = box_wireframe_segments(gt.centers, gt.sizes, gt.yaw)
+    return lg.dashed_segments(segs, *lg.GT_DASH_M, owner=np.repeat(np.arange(len(gt)), WIREFRAME_SEGMENTS))
 
 
 def legend_keys(frame: StudioFrame | None, view: ViewState) -> list[str]:
@@ -376,8 +377,8 @@ class SceneDrawer:
         if not self._stale("pred", key):
             return
         pred = frame.pred_boxes.above(view.score_threshold)
-        segs = box_edge_segments(pred.centers, pred.sizes, pred.yaw).reshape(-1, 2, 3)
-        cols = np.repeat(class_colors(pred.labels), 12, axis=0)
+        segs = box_wireframe_segments(pred.centers, pred.sizes, pred.yaw)
+        cols = np.repeat(class_colors(pred.labels), WIREFRAME_SEGMENTS, axis=0)
         self._segments("/boxes/pred", segs, _segment_colors(cols), 2.5, True)
         vsegs, owner = velocity_segments(pred)
         self._segments("/boxes/pred_velocity", vsegs, _segment_colors(class_colors(pred.labels[owner])), 2.0, True)
