@@ -105,7 +105,7 @@ def test_front_box_projects_into_the_front_camera():
     assert z[0] == pytest.approx(19.0, abs=1e-3) and abs(uv[0, 0] - 176) < 2
     segs, owner = projected_box_segments(np.array([[15.0, 0, 0.8], [-15.0, 0, 0.8]]), np.array([[4, 2, 1.6]] * 2),
                                          np.zeros(2), cam_to_ego, k, (128, 352))
-    assert len(segs) == 12 and set(owner) == {0}, "only the box ahead, all its edges"
+    assert len(segs) == WIREFRAME_SEGMENTS and set(owner) == {0}, "only the box ahead, all its edges and its mark"
 
 
 def test_forward_up_orientation():

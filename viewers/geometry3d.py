@@ -123,25 +123,25 @@ def project_to_image(points_ego: np.ndarray, cam_to_ego: np.ndarray, intrinsic: 
 def projected_box_segments(boxes_centers: np.ndarray, sizes: np.ndarray, yaw: np.ndarray, cam_to_ego: np.ndarray,
                            intrinsic: np.ndarray, image_size: tuple[int, int], min_depth: float = 0.5
                            ) -> tuple[np.ndarray, np.ndarray]:
-    """2D wireframe segments of boxes in one camera image.
+    """2D wireframe segments of boxes in one camera image: the 12 edges and the front mark of each
+    (:func:`box_wireframe_segments`).
 
-    Returns segments ``[k, 2, 2]`` (pixels) and the index of the box of each segment ``[k]``; edges with an end
+    Returns segments ``[k, 2, 2]`` (pixels) and the index of the box of each segment ``[k]``; segments with an end
     behind ``min_depth`` and boxes fully outside the ``(H, W)`` image are dropped.
     """
-    if len(boxes_centers) == 0:
+    n = len(boxes_centers)
+    if n == 0:
         return np.zeros((0, 2, 2), np.float32), np.zeros(0, np.int64)
-    corners = box_corners(boxes_centers, sizes, yaw)  # [n, 8, 3]
-    uv, z = project_to_image(corners, cam_to_ego, intrinsic)
+    segs3 = box_wireframe_segments(boxes_centers, sizes, yaw).reshape(n, WIREFRAME_SEGMENTS * 2, 3)
+    uv, z = project_to_image(segs3, cam_to_ego, intrinsic)  # [n, 2S, 2], [n, 2S]
     h, w = image_size
     inside = ((uv[..., 0] >= 0) & (uv[..., 0] < w) & (uv[..., 1] >= 0) & (uv[..., 1] < h) & (z > min_depth)).any(1)
-    edges = np.asarray(BOX_EDGES, np.int64)  # [12, 2]
-    front = (z[:, edges[:, 0]] > min_depth) & (z[:, edges[:, 1]] > min_depth)  # [n, 12]
-    keep = front & inside[:, None]
-    box, edge = np.nonzero(keep)  # box-major, edges in BOX_EDGES order
+    uv, z = uv.reshape(n, WIREFRAME_SEGMENTS, 2, 2), z.reshape(n, WIREFRAME_SEGMENTS, 2)
+    keep = (z > min_depth).all(-1) & inside[:, None]
+    box, seg = np.nonzero(keep)  # box-major, segments in box_wireframe_segments order
     if box.size == 0:
         return np.zeros((0, 2, 2), np.float32), np.zeros(0, np.int64)
-    segs = np.stack([uv[box, edges[edge, 0]], uv[box, edges[edge, 1]]], 1)
-    return segs.astype(np.float32), box.astype(np.int64)
+    return uv[box, seg].astype(np.float32), box.astype(np.int64)
 
 
 def cell_centers(grid: BEVGrid) -> tuple[np.ndarray, np.ndarray]:
