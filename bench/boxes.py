@@ -21,7 +21,8 @@ nuScenes metric) is matched the same way (any speed); the result gives the headi
 class. A barrier's heading is taken modulo 180 degrees (the nuScenes orientation period of barriers).
 
 Boxes on the ego car (the "bus on the ego" defect): shown boxes whose BEV footprint overlaps the ego car the viewers
-draw (:mod:`viewers.ego_car`: 4.6 x 1.9 m, rear 1.0 m behind the ego origin), raw and de-duplicated, per keyframe.
+draw (:mod:`viewers.ego_car`: 4.6 x 1.9 m, rear 1.0 m behind the ego origin), raw and de-duplicated, per keyframe;
+counted twice: any overlap, and overlaps larger than ``ON_EGO_MIN_M2`` (visibly over the car, not touching it).
 """
 from __future__ import annotations
 
@@ -124,17 +125,22 @@ def ego_footprint() -> np.ndarray:
     return np.array([LENGTH / 2 - REAR_OVERHANG, 0.0, LENGTH, WIDTH, 0.0])
 
 
-def on_ego(boxes: Any, score: float) -> int:
-    """How many boxes of ``boxes`` (:class:`viewers.frame.Boxes`) scored >= ``score`` overlap :func:`ego_footprint`."""
+ON_EGO_MIN_M2 = 0.1
+"""Overlap (m^2, BEV) from which a box counts as visibly over the drawn ego car, not just touching it."""
+
+
+def on_ego(boxes: Any, score: float, min_overlap_m2: float = 0.0) -> int:
+    """How many boxes of ``boxes`` (:class:`viewers.frame.Boxes`) scored >= ``score`` overlap :func:`ego_footprint`
+    by more than ``min_overlap_m2`` square metres (BEV)."""
     import torch
 
-    from beverse.postprocess.detection import rotated_iou_pairs
+    from beverse.postprocess.detection import rotated_intersection_pairs
     keep = boxes.scores >= score
     if not keep.any():
         return 0
     bev = np.concatenate([boxes.centers[keep, :2], boxes.sizes[keep, :2], boxes.yaw[keep, None]], 1)
     ego = np.broadcast_to(ego_footprint(), bev.shape)
-    return int((rotated_iou_pairs(torch.tensor(bev), torch.tensor(ego)) > 0).sum())
+    return int((rotated_intersection_pairs(torch.tensor(bev), torch.tensor(ego)) > min_overlap_m2).sum())
 
 
 def _velocities(pairs: list[tuple[float, float, int, float]], by_class: bool = True) -> dict[str, Any]:
@@ -200,7 +206,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             rows.append({"keyframe": f.index_in_scene, "raw": int((b.scores >= args.score).sum()),
                          "deduplicated": int((deduped.scores >= args.score).sum()),
                          "gt": None if f.gt_boxes is None else len(f.gt_boxes),
-                         "raw_on_ego": on_ego(b, args.score), "deduplicated_on_ego": on_ego(shown, args.score)})
+                         "raw_on_ego": on_ego(b, args.score), "deduplicated_on_ego": on_ego(shown, args.score),
+                         "raw_over_ego": on_ego(b, args.score, ON_EGO_MIN_M2),
+                         "deduplicated_over_ego": on_ego(shown, args.score, ON_EGO_MIN_M2)})
     finally:
         pipe.close()
     res: dict[str, Any] = {
@@ -209,6 +217,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "raw": _jumps([r["raw"] for r in rows]), "deduplicated": _jumps([r["deduplicated"] for r in rows]),
         "velocity": _velocities(pairs), "heading": _headings(headings), "machine": machine(),
         "on_ego": {k: sum(r[f"{k}_on_ego"] for r in rows) for k in ("raw", "deduplicated")},
+        "over_ego": {k: sum(r[f"{k}_over_ego"] for r in rows) for k in ("raw", "deduplicated")},
     }
     if all(r["gt"] is not None for r in rows):
         res["gt"] = _jumps([r["gt"] for r in rows])
@@ -226,7 +235,8 @@ def render(r: dict[str, Any]) -> str:
             f"score >= {r['score']}{switches}\n"
             + table(["boxes", "mean per keyframe", "largest jump", "median jump"], rows) + "\n"
             + f"boxes on the ego car, all keyframes: {r['on_ego']['raw']} raw, {r['on_ego']['deduplicated']} "
-            "de-duplicated\n" + _render_velocity(r) + "\n" + _render_heading(r))
+            f"de-duplicated; by more than {ON_EGO_MIN_M2} m^2: {r['over_ego']['raw']} raw, "
+            f"{r['over_ego']['deduplicated']} de-duplicated\n" + _render_velocity(r) + "\n" + _render_heading(r))
 
 
 def _render_velocity(r: dict[str, Any]) -> str:

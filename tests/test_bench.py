@@ -186,6 +186,7 @@ def test_bench_boxes_quick():
     assert res["raw"]["max_jump"] == abs(raw[1] - raw[0]) and res["raw"]["mean"] == pytest.approx(sum(raw) / 2)
     for kind in ("raw", "deduplicated"):
         assert res["on_ego"][kind] == sum(r[f"{kind}_on_ego"] for r in res["keyframes"])
+        assert res["over_ego"][kind] == sum(r[f"{kind}_over_ego"] for r in res["keyframes"]) <= res["on_ego"][kind]
     assert all(0 <= r["deduplicated_on_ego"] <= r["deduplicated"] for r in res["keyframes"])
     v = res["velocity"]
     assert v["matched_moving"] >= 0
@@ -322,3 +323,16 @@ def test_on_ego_counts_the_boxes_over_the_drawn_ego_car():
     assert on_ego(boxes, 0.3) == 3
     assert on_ego(boxes, 0.1) == 4
     assert on_ego(boxes, 0.95) == 0
+    # overlap areas: the bonnet touch 0.1 x 1.9 = 0.19 m^2, the bus alongside 4.6 x 0.2 = 0.92 m^2
+    assert on_ego(boxes, 0.3, 0.18) == 3 and on_ego(boxes, 0.3, 0.2) == 2 and on_ego(boxes, 0.3, 0.93) == 1
+
+
+def test_rotated_intersection_of_hand_made_boxes():
+    from beverse.postprocess.detection import rotated_intersection_pairs, rotated_iou_pairs
+    a = torch.tensor([[0.0, 0.0, 2.0, 2.0, 0.0], [0.0, 0.0, 2.0, 2.0, 0.0], [0.0, 0.0, 2.0, 2.0, 0.0]])
+    b = torch.tensor([[1.0, 1.0, 2.0, 2.0, 0.0],          # a 1 x 1 corner
+                      [0.0, 0.0, 2.0, 2.0, math.pi / 4],  # turned 45 deg: a regular octagon, 8 (sqrt 2 - 1)
+                      [3.0, 0.0, 2.0, 2.0, 0.0]])         # apart
+    torch.testing.assert_close(rotated_intersection_pairs(a, b),
+                               torch.tensor([1.0, 8 * (math.sqrt(2) - 1), 0.0], dtype=torch.float64))
+    torch.testing.assert_close(rotated_iou_pairs(a, b)[:1], torch.tensor([1.0 / 7.0]))

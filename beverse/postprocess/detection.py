@@ -25,6 +25,7 @@ __all__ = [
     "DetTestConfig",
     "Detections",
     "bev_box_corners",
+    "rotated_intersection_pairs",
     "rotated_iou_pairs",
     "rotated_iou",
     "rotate_nms",
@@ -109,14 +110,20 @@ def _convex_area(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where(n_valid >= 3, area, torch.zeros_like(area))
 
 
-def rotated_iou_pairs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """IoU of paired BEV boxes ``a [P, 5]``, ``b [P, 5]`` -> ``[P]`` (computed in float64)."""
+def rotated_intersection_pairs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Intersection areas of paired BEV boxes ``a [P, 5]``, ``b [P, 5]`` -> ``[P]`` float64 (square metres)."""
     a64, b64 = a.to(torch.float64), b.to(torch.float64)
     ca, cb = bev_box_corners(a64), bev_box_corners(b64)
     cross_pts, cross_ok = _edge_crossings(ca, cb)
     pts = torch.cat([ca, cb, cross_pts], 1)
     ok = torch.cat([_inside(ca, b64), _inside(cb, a64), cross_ok], 1)
-    inter = _convex_area(pts, ok)
+    return _convex_area(pts, ok)
+
+
+def rotated_iou_pairs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """IoU of paired BEV boxes ``a [P, 5]``, ``b [P, 5]`` -> ``[P]`` (computed in float64)."""
+    a64, b64 = a.to(torch.float64), b.to(torch.float64)
+    inter = rotated_intersection_pairs(a64, b64)
     area_a = a64[:, 2] * a64[:, 3]
     area_b = b64[:, 2] * b64[:, 3]
     union = (area_a + area_b - inter).clamp(min=1e-8)
