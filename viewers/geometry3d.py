@@ -18,6 +18,8 @@ BOX_EDGES: np.ndarray = np.array([
     [0, 4], [1, 5], [2, 6], [3, 7],  # vertical
 ], dtype=np.int64)
 """The 12 edges of the corner order of :func:`box_corners`."""
+WIREFRAME_SEGMENTS = len(BOX_EDGES) + 1
+"""Segments per box of :func:`box_wireframe_segments`: the edges and the front mark."""
 
 
 def box_frame_angle(yaw: np.ndarray) -> np.ndarray:
@@ -81,13 +83,9 @@ def box_wireframe_segments(centers: np.ndarray, sizes: np.ndarray, yaw: np.ndarr
     """The 12 edges and the front mark of ``n`` boxes, box by box: segments ``[n * 13, 2, 3]``
     (:func:`box_edge_segments`, :func:`box_front_segments`)."""
     n = np.asarray(centers).reshape(-1, 3).shape[0]
-    edges = box_edge_segments(centers, sizes, yaw).reshape(n, 12, 2, 3)
+    edges = box_edge_segments(centers, sizes, yaw).reshape(n, len(BOX_EDGES), 2, 3)
     front = box_front_segments(centers, sizes, yaw).reshape(n, 1, 2, 3)
     return np.concatenate([edges, front], 1).reshape(-1, 2, 3)
-
-
-WIREFRAME_SEGMENTS = 13
-"""Segments per box of :func:`box_wireframe_segments`."""
 
 
 def yaw_quaternion_wxyz(yaw: np.ndarray) -> np.ndarray:
