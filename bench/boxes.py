@@ -129,18 +129,24 @@ ON_EGO_MIN_M2 = 0.1
 """Overlap (m^2, BEV) from which a box counts as visibly over the drawn ego car, not just touching it."""
 
 
-def on_ego(boxes: Any, score: float, min_overlap_m2: float = 0.0) -> int:
-    """How many boxes of ``boxes`` (:class:`viewers.frame.Boxes`) scored >= ``score`` overlap :func:`ego_footprint`
-    by more than ``min_overlap_m2`` square metres (BEV)."""
+def ego_overlaps(boxes: Any, score: float) -> np.ndarray:
+    """BEV overlap areas (m^2) with :func:`ego_footprint` of the boxes of ``boxes`` (:class:`viewers.frame.Boxes`)
+    scored >= ``score``, ``[k]``."""
     import torch
 
     from beverse.postprocess.detection import rotated_intersection_pairs
     keep = boxes.scores >= score
     if not keep.any():
-        return 0
+        return np.zeros(0)
     bev = np.concatenate([boxes.centers[keep, :2], boxes.sizes[keep, :2], boxes.yaw[keep, None]], 1)
     ego = np.broadcast_to(ego_footprint(), bev.shape)
-    return int((rotated_intersection_pairs(torch.tensor(bev), torch.tensor(ego)) > min_overlap_m2).sum())
+    return rotated_intersection_pairs(torch.tensor(bev), torch.tensor(ego)).numpy()
+
+
+def on_ego(boxes: Any, score: float, min_overlap_m2: float = 0.0) -> int:
+    """How many boxes of ``boxes`` scored >= ``score`` overlap :func:`ego_footprint` by more than
+    ``min_overlap_m2`` square metres (BEV)."""
+    return int((ego_overlaps(boxes, score) > min_overlap_m2).sum())
 
 
 def _velocities(pairs: list[tuple[float, float, int, float]], by_class: bool = True) -> dict[str, Any]:
@@ -203,12 +209,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             if f.gt_boxes is not None:
                 pairs += velocity_pairs(shown, f.gt_boxes, args.score)
                 headings += heading_pairs(shown, f.gt_boxes, args.score)
-            rows.append({"keyframe": f.index_in_scene, "raw": int((b.scores >= args.score).sum()),
-                         "deduplicated": int((deduped.scores >= args.score).sum()),
-                         "gt": None if f.gt_boxes is None else len(f.gt_boxes),
-                         "raw_on_ego": on_ego(b, args.score), "deduplicated_on_ego": on_ego(shown, args.score),
-                         "raw_over_ego": on_ego(b, args.score, ON_EGO_MIN_M2),
-                         "deduplicated_over_ego": on_ego(shown, args.score, ON_EGO_MIN_M2)})
+            row = {"keyframe": f.index_in_scene, "raw": int((b.scores >= args.score).sum()),
+                   "deduplicated": int((deduped.scores >= args.score).sum()),
+                   "gt": None if f.gt_boxes is None else len(f.gt_boxes)}
+            for kind, boxes in (("raw", b), ("deduplicated", shown)):
+                overlaps = ego_overlaps(boxes, args.score)
+                row[f"{kind}_on_ego"] = int((overlaps > 0).sum())
+                row[f"{kind}_over_ego"] = int((overlaps > ON_EGO_MIN_M2).sum())
+            rows.append(row)
     finally:
         pipe.close()
     res: dict[str, Any] = {

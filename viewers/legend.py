@@ -156,8 +156,8 @@ class Legend:
     note: str = ""
 
 
-OTHER_KEYS: tuple[str, ...] = ("pred_boxes", "pred_velocity", "gt_boxes", "boxes", "expected_depth", "depth_entropy", "gt_depth",
-                               "depth_abs_error", "lifted_points", "probe_ray")
+OTHER_KEYS: tuple[str, ...] = ("pred_boxes", "pred_velocity", "gt_boxes", "boxes", "expected_depth", "depth_entropy",
+                               "gt_depth", "depth_abs_error", "lifted_points", "probe_ray")
 """Legend keys that are not BEV layers."""
 
 
@@ -303,7 +303,8 @@ def all_legends(max_depth: float = MAX_DEPTH, max_entropy: float = MAX_ENTROPY,
                note="class colour; label = class + score; line on top: the front"),
         Legend("pred_velocity", "velocity arrows (predicted)",
                note=f"class colour; 1 s of travel; none < {VELOCITY_ARROW_MIN_SPEED:g} m/s"),
-        Legend("gt_boxes", "GT boxes (dashed, lighter)", class_swatches(True), note="same hue as the class, lighter; line on top: the front"),
+        Legend("gt_boxes", "GT boxes (dashed, lighter)", class_swatches(True),
+               note="same hue as the class, lighter; line on top: the front"),
         Legend(BevLayer.DET_HEATMAP.value, "detection heatmap", bar=probability_bar("object centre"),
                note="max over classes"),
         Legend(BevLayer.MAP_PRED.value, "map prediction", map_swatches(), note="background transparent in 3D"),
