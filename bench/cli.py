@@ -1,4 +1,4 @@
-"""``beverse bench {pool,future,e2e,viewer,load,studio,data,train,boxes}``: benchmarks (not tests; timings are reported, never asserted).
+"""``beverse bench {pool,future,e2e,viewer,load,studio,data,train,boxes,velocity-cue}``: benchmarks (not tests; timings are reported, never asserted).
 
 ``--json`` prints exactly one JSON object; ``--quick`` runs tiny sizes with one repetition (smoke tests).
 """
@@ -24,6 +24,8 @@ BENCHES = {
     "train": ("bench.train", "one training step (batch 2, real labels) in fp32 and bf16 autocast: bf16_step_speedup"),
     "boxes": ("bench.boxes", "predicted boxes shown per keyframe with and without the display de-duplication, and "
                              "the keyframe-to-keyframe jumps of that count (counts, not timings)"),
+    "velocity-cue": ("bench.velocity_cue", "a small CNN probe trained on the frozen model's BEV stages under BEV "
+                                           "flips: is the motion of objects readable, and at which stage (not a timing)"),
     "studio": ("bench.studio", "a fixed sequence of user actions through the real studio pipeline: grid change, "
                                "sample step, display toggle and probe latencies"),
 }

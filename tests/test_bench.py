@@ -336,3 +336,58 @@ def test_rotated_intersection_of_hand_made_boxes():
     torch.testing.assert_close(rotated_intersection_pairs(a, b),
                                torch.tensor([1.0, 8 * (math.sqrt(2) - 1), 0.0], dtype=torch.float64))
     torch.testing.assert_close(rotated_iou_pairs(a, b)[:1], torch.tensor([1.0 / 7.0]))
+
+
+def test_bench_velocity_cue_quick():
+    """The probe bench: every stage scored on the held-out keyframes as they are and mirrored, over the same GT."""
+    res = run_bench("velocity-cue", timeout=600.0)
+    assert res["bench"] == "velocity-cue" and set(res["stages"]) == {"frames", "present", "temporal"}
+    assert res["train_items"] == 4 * res["train_keyframes"] == 16 and res["val_keyframes"] == 2
+    zero = {round(s[v]["l1_of_zero"], 6) for s in res["stages"].values() for v in ("identity", "mirror_y")}
+    assert len(zero) == 1 and zero.pop() > 0  # a mirror keeps every speed: the same L1 of predicting 0
+    counts = {v: {g: c["moving_gt"] for g, c in res["stages"]["frames"][v]["groups"].items()}
+              for v in ("identity", "mirror_y")}
+    assert counts["identity"] == counts["mirror_y"] and sum(counts["identity"].values()) > 0
+    for s in res["stages"].values():
+        for v in ("identity", "mirror_y"):
+            for c in s[v]["groups"].values():
+                assert -1.0 <= c["cosine_median"] <= 1.0 and 0.0 <= c["predicted_moving"] <= 1.0
+                assert c["gt_speed_median"] > 1.0
+
+
+def test_velocity_cue_mirrored_keyframe_has_mirrored_targets():
+    """collect() on a keyframe mirrored y -> -y: the same GT boxes, vy negated, centre cells in mirrored rows."""
+    from bench.velocity_cue import collect
+    from beverse.data.augmentation import BevAug
+    from beverse.data.dataset import BEVerseDataset
+    from beverse.loading import load_model
+
+    model = load_model("nano", ROOT / "sample_data" / "checkpoints" / "nano.pth", "cpu", "fp32").model
+    sets = [collect(model, BEVerseDataset(ROOT / "sample_data", "v1.0-mini", model.cfg, eval_bev_aug=aug), 1,
+                    ["present"]) for aug in (BevAug(), BevAug(flip_horizontal=True))]
+    (v0, c0), (v1, c1) = [(s.velocity[0], s.cells[0]) for s in sets]
+    h, w = model.cfg.head.det.grid.shape
+    assert len(v0) == len(v1) > 0 and torch.equal(sets[0].group[0], sets[1].group[0])
+    assert torch.allclose(v1, v0 * torch.tensor([1.0, -1.0]), atol=1e-4)
+    moved = torch.stack([c0 // w, c0 % w], 1), torch.stack([c1 // w, c1 % w], 1)
+    assert torch.equal(moved[0][:, 1], moved[1][:, 1])  # same column (x)
+    assert torch.all((moved[0][:, 0] + moved[1][:, 0] - (h - 1)).abs() <= 1)  # mirrored row (y), up to the cell edge
+    assert sets[0].inputs["present"][0].shape == (model.cfg.view_transformer.context_channels, h, w)
+
+
+def test_velocity_cue_score_of_hand_made_vectors():
+    from bench.velocity_cue import score
+
+    target = torch.tensor([[3.0, 0.0], [0.0, 2.0], [0.0, -4.0], [0.1, 0.0], [0.0, 0.0]])
+    pred = torch.tensor([[1.0, 0.0], [0.0, -0.2], [0.0, -1.0], [0.3, 0.4], [0.0, 0.0]])
+    group = torch.tensor([0, 0, 1, 0, 1])
+    s = score(pred, target, group, ["car", "bus"])
+    car, bus = s["groups"]["car"], s["groups"]["bus"]
+    assert car["moving_gt"] == 2 and bus["moving_gt"] == 1
+    assert car["predicted_moving"] == 0.5 and bus["predicted_moving"] == 1.0  # 1.0 and 0.2 m/s; 1.0 m/s
+    # cosines +1 and -1: torch's median of an even count is the lower one
+    assert car["cosine_median"] == pytest.approx(-1.0) and bus["cosine_median"] == pytest.approx(1.0)
+    assert car["speed_median"] == pytest.approx(0.2) and car["gt_speed_median"] == pytest.approx(2.0)
+    assert s["static_speed_mean"] == pytest.approx((0.5 + 0.0) / 2)
+    assert s["l1"] == pytest.approx((2.0 + 2.2 + 3.0 + 0.6 + 0.0) / 5)
+    assert s["l1_of_zero"] == pytest.approx((3.0 + 2.0 + 4.0 + 0.1 + 0.0) / 5)
