@@ -29,12 +29,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bench.boxes import MOVING_MPS
 from bench.common import add_model_arguments, default_checkpoint, emit, machine, table
 from beverse import cli_args
 
 STAGES = ("frames", "present", "temporal")
-MOVING_MPS = 1.0
-"""A GT box faster than this (m/s) counts as moving."""
 STATIC_MPS = 0.2
 """A GT box slower than this (m/s) counts as static."""
 PREDICTED_MOVING_MPS = 0.5
