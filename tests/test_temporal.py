@@ -147,3 +147,60 @@ def test_alignment_commutes_with_the_bev_augmentation():
     # without the conjugation the motion acts along the wrong (augmented) axes: frame 0 misses the present
     unconjugated = align_past_frames(augmented_x, ego, grid)
     assert _iou(unconjugated[0, 0], augmented_x[0, 2]) < 0.05
+
+
+def _moving_blobs(gen: torch.Generator, b: int, c: int, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Three BEV frames ``[b, 3, c, size, size]`` (oldest first) of one Gaussian blob with a fixed random feature
+    vector, moving 1-2 cells per frame in a random direction over noise; returns (frames, velocity ``[b, 2]`` in
+    cells per frame as (x, y), flat index of the blob's present cell ``[b]``)."""
+    emb = torch.randn(c, generator=gen)
+    x = 0.1 * torch.randn(b, 3, c, size, size, generator=gen)
+    ang = 2 * torch.pi * torch.rand(b, generator=gen)
+    speed = 1 + torch.rand(b, generator=gen)
+    v = torch.stack([ang.cos(), ang.sin()], 1) * speed[:, None]
+    centre = size / 4 + (size / 2) * torch.rand(b, 2, generator=gen)
+    yy, xx = torch.meshgrid(torch.arange(size).float(), torch.arange(size).float(), indexing="ij")
+    for k in range(3):
+        p = centre - (2 - k) * v
+        g = torch.exp(-((xx - p[:, 0, None, None]) ** 2 + (yy - p[:, 1, None, None]) ** 2) / 2.0)
+        x[:, k] += g[:, None] * emb[None, :, None, None]
+    cell = centre.round().long()
+    return x, v, cell[:, 1] * size + cell[:, 0]
+
+
+def _fit_displacement(past: bool, steps: int = 150) -> tuple[float, float]:
+    """Train a fresh nano Temporal3DConvModel + a small readout on :func:`_moving_blobs` (velocity L1 at the blob's
+    present cell); ``past=False`` replaces the past frames by the present one. Returns (L1 over the last 30 steps,
+    L1 of predicting 0 on the same batches)."""
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(0)
+    cfg = get_config("nano")
+    c, size, b = cfg.view_transformer.context_channels, 24, 8
+    tm = Temporal3DConvModel(c, cfg.view_transformer.grid, cfg.temporal)
+    head = torch.nn.Sequential(torch.nn.Conv2d(c, 32, 3, padding=1), torch.nn.ReLU(), torch.nn.Conv2d(32, 2, 1))
+    opt = torch.optim.AdamW([*tm.parameters(), *head.parameters()], lr=2e-3)
+    ego, valid = torch.zeros(b, 7, 6), torch.ones(b, 7, dtype=torch.bool)
+    l1s, zeros = [], []
+    for step in range(steps):
+        x, v, idx = _moving_blobs(gen, b, c, size)
+        if not past:
+            x = x[:, -1:].expand_as(x).contiguous()
+        pred = head(tm(x, ego, valid, align=False)).flatten(2)[torch.arange(b), :, idx]  # [b, 2]
+        loss = (pred - v).abs().sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step >= steps - 30:
+            l1s.append(loss.item())
+            zeros.append(v.abs().sum(-1).mean().item())
+    return float(np.mean(l1s)), float(np.mean(zeros))
+
+
+def test_temporal_model_learns_a_displacement_only_from_the_past_frames():
+    """The present output reads the motion between the three frames: a fresh temporal model + readout learn a moving
+    blob's velocity (random direction, so no prior helps) to well under the L1 of predicting 0, and do not when the
+    past frames are copies of the present one."""
+    l1, zero = _fit_displacement(past=True)
+    assert l1 < 0.5 * zero, (l1, zero)
+    l1_static, zero_static = _fit_displacement(past=False)
+    assert l1_static > 0.8 * zero_static, (l1_static, zero_static)
