@@ -150,8 +150,8 @@ def test_alignment_commutes_with_the_bev_augmentation():
 
 
 def _moving_blobs(gen: torch.Generator, b: int, c: int, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Three BEV frames ``[b, 3, c, size, size]`` (oldest first) of one Gaussian blob with a fixed random feature
-    vector, moving 1-2 cells per frame in a random direction over noise; returns (frames, velocity ``[b, 2]`` in
+    """Three BEV frames ``[b, 3, c, size, size]`` (oldest first) of one Gaussian blob per sample (one random feature
+    vector per call), moving 1-2 cells per frame in a random direction over noise; returns (frames, velocity ``[b, 2]`` in
     cells per frame as (x, y), flat index of the blob's present cell ``[b]``)."""
     emb = torch.randn(c, generator=gen)
     x = 0.1 * torch.randn(b, 3, c, size, size, generator=gen)
