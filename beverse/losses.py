@@ -8,6 +8,7 @@ motion labels are already aligned to the present ego frame (docs/PAPER_TO_CODE.m
 """
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 from typing import Mapping, Sequence
@@ -24,6 +25,7 @@ __all__ = [
     "gaussian_radius",
     "gaussian_kernel",
     "draw_gaussian",
+    "Penalty",
     "CenterPointTargets",
     "det_targets",
     "det_loss",
@@ -55,6 +57,8 @@ CODE_SIZE: int = 10
 """Regression target: dx, dy, z_gravity, log x/y/z size, sin yaw, cos yaw, vx, vy."""
 REG_HEADS: tuple[str, ...] = ("reg", "height", "dim", "rot", "vel")
 """Head keys concatenated (in this order) into the 10-channel box prediction."""
+VELOCITY_COLUMNS: slice = slice(8, 10)
+"""Columns vx, vy of the 10-channel box code."""
 HEATMAP: str = "heatmap"
 IGNORE_INDEX: int = 255
 
@@ -64,6 +68,22 @@ SEGMENTATION, INSTANCE, CENTERNESS, OFFSET, FLOW = "segmentation", "instance", "
 PRED_CENTER, PRED_OFFSET, PRED_FLOW = "instance_center", "instance_offset", "instance_flow"
 PRESENT_MU, PRESENT_LOG_SIGMA = "present_mu", "present_log_sigma"
 FUTURE_MU, FUTURE_LOG_SIGMA = "future_mu", "future_log_sigma"
+
+
+class Penalty(enum.Enum):
+    """Penalty of one regression residual r: ``L1`` |r| (every BEVerse regression), ``L2`` r^2.
+
+    ``L2`` exists for a training aid that is not in BEVerse (``beverse train --velocity-l2-iters``,
+    docs/DEMO_MODEL_DEFECTS.md section 1): under L1 the many static targets (velocity exactly 0) pull a small
+    prediction back as hard as a mover pushes, and a temporal model trained from the demo checkpoint never exposes
+    the displacement between frames; under r^2 a static target's pull shrinks with the prediction."""
+
+    L1 = "l1"
+    L2 = "l2"
+
+    def __call__(self, residual: torch.Tensor) -> torch.Tensor:
+        """Elementwise penalty of ``residual`` (same shape)."""
+        return residual.abs() if self is Penalty.L1 else residual.square()
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -219,8 +239,11 @@ def det_targets(gt_boxes: Sequence[torch.Tensor], gt_labels: Sequence[torch.Tens
 
 
 def det_loss(preds: Sequence[Mapping[str, torch.Tensor]], targets: CenterPointTargets,
-             cfg: DetHeadConfig) -> dict[str, torch.Tensor]:
+             cfg: DetHeadConfig, velocity_penalty: Penalty = Penalty.L1) -> dict[str, torch.Tensor]:
     """CenterPoint losses (docs/PAPER_TO_CODE.md §6.1), one heatmap and one box loss per task group.
+
+    The box loss is the code-weighted L1 of the 10 code channels; ``velocity_penalty`` ``L2`` squares the residual
+    of the two velocity channels instead (a training aid, see :class:`Penalty`; BEVerse: ``L1``).
 
     Args:
         preds: per group dict with reg ``[B,2,H,W]``, height ``[B,1,H,W]``, dim ``[B,3,H,W]`` (log sizes),
@@ -248,7 +271,12 @@ def det_loss(preds: Sequence[Mapping[str, torch.Tensor]], targets: CenterPointTa
         target = torch.where(not_nan, target, torch.zeros_like(target))
         weights = mask * gathered.new_tensor(cfg.code_weights)
         num = targets.masks[g].float().sum()
-        l1 = ((gathered - target).abs() * weights).sum() / (num + 1e-4)
+        residual = gathered - target
+        per = residual.abs()
+        if velocity_penalty is not Penalty.L1:
+            per = torch.cat([per[..., :VELOCITY_COLUMNS.start], velocity_penalty(residual[..., VELOCITY_COLUMNS]),
+                             per[..., VELOCITY_COLUMNS.stop:]], dim=-1)
+        l1 = (per * weights).sum() / (num + 1e-4)
         out[f"task{g}.loss_bbox"] = BBOX_LOSS_WEIGHT * l1
     return out
 
@@ -326,12 +354,12 @@ def _motion_center_loss(logits: torch.Tensor, target: torch.Tensor, frame_mask: 
 
 
 def _motion_vector_loss(pred: torch.Tensor, target: torch.Tensor, frame_mask: torch.Tensor,
-                        cfg: MotionHeadConfig) -> torch.Tensor:
-    """L1 summed over the 2 channels, discounted, averaged over instance pixels of valid frames."""
+                        cfg: MotionHeadConfig, penalty: Penalty = Penalty.L1) -> torch.Tensor:
+    """L1 (or ``penalty``) summed over the 2 channels, discounted, averaged over instance pixels of valid frames."""
     t = pred.shape[1]
     valid = (target[:, :, 0] != IGNORE_INDEX) & (target[:, :, 1] != IGNORE_INDEX)  # [B, T, H, W]
     valid = valid & frame_mask[:, :, None, None]
-    l1 = (pred - target).abs().sum(dim=2)  # [B, T, H, W]
+    l1 = penalty(pred - target).sum(dim=2)  # [B, T, H, W]
     l1 = l1 * _discounts(t, cfg.future_discount, l1).view(1, t, 1, 1)
     n = valid.sum()
     if n == 0:
@@ -353,7 +381,7 @@ def _kl_loss(preds: Mapping[str, torch.Tensor], sample_mask: torch.Tensor) -> to
 
 def motion_loss(preds: Mapping[str, torch.Tensor], labels: Mapping[str, torch.Tensor],
                 future_egomotions: torch.Tensor | None, img_is_valid: torch.Tensor,
-                cfg: MotionHeadConfig) -> dict[str, torch.Tensor]:
+                cfg: MotionHeadConfig, flow_penalty: Penalty = Penalty.L1) -> dict[str, torch.Tensor]:
     """Motion losses (docs/PAPER_TO_CODE.md §6.3 / §6.4), each already multiplied by its loss weight.
 
     Args:
@@ -364,6 +392,7 @@ def motion_loss(preds: Mapping[str, torch.Tensor], labels: Mapping[str, torch.Te
             ``[B,T,1,H,W]``, offset ``[B,T,2,H,W]``, flow ``[B,T,2,H,W]`` (255 = ignore).
         future_egomotions: ``[B, R+T-1, 6]``; not used (labels arrive already aligned), kept for signature parity.
         img_is_valid: ``[B, R+T-1]`` bool.
+        flow_penalty: of the flow residual (BEVerse: ``L1``; ``L2`` is a training aid, see :class:`Penalty`).
 
     Returns loss_motion_seg (x seg_weight), loss_motion_centerness, loss_motion_offset, and when flow is
     predicted loss_motion_flow, and when the distributions are present loss_motion_prob (x prob_weight).
@@ -377,7 +406,8 @@ def motion_loss(preds: Mapping[str, torch.Tensor], labels: Mapping[str, torch.Te
         "loss_motion_offset": _motion_vector_loss(preds[PRED_OFFSET], labels[OFFSET], frame_mask, cfg),
     }
     if PRED_FLOW in preds and FLOW in labels:
-        out["loss_motion_flow"] = _motion_vector_loss(preds[PRED_FLOW], labels[FLOW], frame_mask, cfg)
+        out["loss_motion_flow"] = _motion_vector_loss(preds[PRED_FLOW], labels[FLOW], frame_mask, cfg,
+                                                       flow_penalty)
     if all(k in preds for k in (PRESENT_MU, PRESENT_LOG_SIGMA, FUTURE_MU, FUTURE_LOG_SIGMA)):
         out["loss_motion_prob"] = cfg.prob_weight * _kl_loss(preds, sample_mask)
     return out

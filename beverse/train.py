@@ -45,8 +45,8 @@ from beverse.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from beverse.distributed import DistInfo, launched_by_torchrun, setup_distributed, teardown_distributed
 from beverse.loading import Precision, add_runtime_arguments, load_model, resolve_device, resolve_precision
 from beverse.config import CLASS_NAMES, PRESETS, BEVerseConfig, ResNetConfig, SwinConfig, get_config
-from beverse.losses import (TASK_DET, TASK_MAP, TASK_MOTION, depth_loss, det_loss, det_targets, map_loss,
-                            motion_loss, scale_task_losses)
+from beverse.losses import (TASK_DET, TASK_MAP, TASK_MOTION, Penalty, depth_loss, det_loss, det_targets,
+                            map_loss, motion_loss, scale_task_losses)
 from beverse.data.dataset import TRAIN_INFO_CACHE, BEVerseDataset
 from beverse.data.motion_labels import aligned_motion_labels
 from beverse.data.nuscenes import DataError
@@ -141,6 +141,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth-weight", type=cli_args.non_negative_float, default=0.0,
                         help="auxiliary depth loss weight (not in the paper; BEVDepth-style cross-entropy of the "
                              "present frame's depth distributions against the dataroot's depth/ images; 0 = off)")
+    parser.add_argument("--velocity-l2-iters", type=cli_args.non_negative_int, default=0, metavar="N",
+                        help="training aid, not in BEVerse: for the first N iterations the detection velocity and "
+                             "motion flow losses square the residual instead of L1, so the temporal model learns to "
+                             "carry the displacement between frames (docs/DEMO_MODEL_DEFECTS.md section 1); "
+                             "default 0 (the official L1 throughout)")
     parser.add_argument("--no-past-grad", action="store_true",
                         help="encode the past frames' images without autograd (saves ~2/3 of the image "
                              "encoder's backward; the present frame trains it)")
@@ -319,32 +324,36 @@ def future_distribution_inputs(aligned: Mapping[str, torch.Tensor], n_future: in
 
 
 def task_losses(cfg: BEVerseConfig, outputs: Mapping[str, Any], batch: Mapping[str, Any],
-                aligned_motion: Mapping[str, torch.Tensor]) -> dict[str, dict[str, torch.Tensor]]:
-    """Unweighted losses per enabled task (``{"3dod": {...}, "map": {...}, "motion": {...}}``)."""
+                aligned_motion: Mapping[str, torch.Tensor], motion_penalty: Penalty = Penalty.L1
+                ) -> dict[str, dict[str, torch.Tensor]]:
+    """Unweighted losses per enabled task (``{"3dod": {...}, "map": {...}, "motion": {...}}``).
+
+    ``motion_penalty``: of the detection velocity and motion flow residuals (BEVerse: L1; L2 during
+    ``--velocity-l2-iters``)."""
     head = cfg.head
     out: dict[str, dict[str, torch.Tensor]] = {}
     if head.det is not None:
         targets = det_targets(list(batch[GT_BOXES]), list(batch[GT_LABELS]), head.det)
-        out[TASK_DET] = det_loss(outputs[TASK_DET], targets, head.det)
+        out[TASK_DET] = det_loss(outputs[TASK_DET], targets, head.det, velocity_penalty=motion_penalty)
     if head.map is not None:
         out[TASK_MAP] = map_loss(outputs[TASK_MAP], batch[SEMANTIC_INDICES], head.map)
     if head.motion is not None:
         labels = {LOSS_MOTION_KEYS[k]: v for k, v in aligned_motion.items()}
         out[TASK_MOTION] = motion_loss(outputs[TASK_MOTION], labels, batch[FUTURE_EGOMOTIONS],
-                                       batch[IMG_IS_VALID], head.motion)
+                                       batch[IMG_IS_VALID], head.motion, flow_penalty=motion_penalty)
     return out
 
 
 def forward_losses(model: nn.Module, cfg: BEVerseConfig, batch: Mapping[str, Any], device: torch.device,
-                   depth_weight: float = 0.0, precision: Precision = Precision.FP32
-                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                   depth_weight: float = 0.0, precision: Precision = Precision.FP32,
+                   motion_penalty: Penalty = Penalty.L1) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """One training forward: align motion labels (on the batch's device before the move), run the model with the
     future labels, compute the task-weighted losses (plus ``depth_weight`` x the auxiliary depth loss on the present
     frame when the batch has ``gt_depth``). Returns (total loss, every scaled entry).
 
     ``precision`` bf16 / fp16: the model's forward runs under autocast (parameters stay float32: the optimizer
     updates fp32 master weights); its outputs are cast to float32 and every loss is computed outside autocast in
-    float32."""
+    float32. ``motion_penalty``: see :func:`task_losses`."""
     aligned = aligned_motion_labels(batch, cfg, augmented=True)
     batch = to_device(batch, device)
     aligned = to_device(aligned, device)
@@ -354,7 +363,7 @@ def forward_losses(model: nn.Module, cfg: BEVerseConfig, batch: Mapping[str, Any
     with precision.autocast(device):
         staged = model(batch, motion_kwargs=motion_kwargs)
     outputs = to_float32(staged.outputs)
-    scaled = scale_task_losses(task_losses(cfg, outputs, batch, aligned), cfg.head)
+    scaled = scale_task_losses(task_losses(cfg, outputs, batch, aligned, motion_penalty), cfg.head)
     if depth_weight > 0 and GT_DEPTH in batch:
         scaled["depth.loss_depth"] = depth_weight * depth_loss(staged.depth[:, -1].float(), batch[GT_DEPTH],
                                                                cfg.view_transformer.dbound)
@@ -618,8 +627,9 @@ class Trainer:
         """Forward, backward, clip, optimizer step at ``self.iteration``; returns the logged values."""
         set_train_mode(self.model, self.trainable)
         self.scheduler.step(self.iteration)
+        penalty = self.motion_penalty()
         total, scaled = forward_losses(self.model, self.cfg, batch, self.info.device,
-                                       getattr(self.args, "depth_weight", 0.0), self.precision)
+                                       getattr(self.args, "depth_weight", 0.0), self.precision, penalty)
         if not torch.isfinite(total):
             details = ", ".join(f"{k}={float(v):.4g}" for k, v in scaled.items())
             raise FloatingPointError(f"non-finite loss at iteration {self.iteration}: {details}")
@@ -631,8 +641,13 @@ class Trainer:
         values = {k: float(v.detach()) for k, v in scaled.items()}
         values["loss"] = float(total.detach())
         values["grad_norm"] = float(grad_norm)
+        values["velocity_l2"] = float(penalty is Penalty.L2)
         self.iteration += 1
         return values
+
+    def motion_penalty(self) -> Penalty:
+        """The velocity / flow penalty of the current iteration: L2 during ``--velocity-l2-iters``, then L1."""
+        return Penalty.L2 if self.iteration < getattr(self.args, "velocity_l2_iters", 0) else Penalty.L1
 
     # ---- the loop -------------------------------------------------------------------------------------------
     def _loader(self, epoch: int, skip: int) -> DataLoader:

@@ -6,7 +6,7 @@ import torch
 
 from beverse.config import BEVGrid, DetHeadConfig, HeadConfig, MapHeadConfig, MotionHeadConfig, get_config
 from beverse.losses import (
-    det_loss, det_targets, gaussian_focal_loss, gaussian_kernel, gaussian_radius, map_loss, motion_frame_masks,
+    Penalty, det_loss, det_targets, gaussian_focal_loss, gaussian_kernel, gaussian_radius, map_loss, motion_frame_masks,
     motion_loss, scale_task_losses, total_loss,
 )
 
@@ -115,6 +115,40 @@ def test_det_loss_hand_values_and_backward():
     assert g is not None and torch.isfinite(g).all()
     assert g[0, 0, 63, 64] == pytest.approx(-0.25 / (2 + 1e-4), rel=1e-4)  # d|0 - 1| / dp = -1
     assert preds[0]["heatmap"].grad is not None
+
+
+def test_velocity_l2_squares_only_the_velocity_residual():
+    """The training aid's box loss: the same hand case, residuals of vx = 1, vy = -2 squared (1 + 4 instead of 1 + 2),
+    every other channel still |r|; the gradient at vx is 2 (p - 1) instead of -1."""
+    box = torch.tensor([[0.4, -0.4, -1.0, 1.0, 1.0, 2.0, 0.0, 1.0, -2.0]])
+    t = det_targets([box, box], [torch.tensor([0]), torch.tensor([0])], DET)
+    preds = _det_preds(DET, 2, fill_logit=-30.0, requires_grad=True)
+    losses = det_loss(preds, t, DET, velocity_penalty=Penalty.L2)
+    per_obj = 0.5 + 0.5 + math.log(2) + 1.0 + 1.0 + 4.0
+    assert float(losses["task0.loss_bbox"].detach()) == pytest.approx(0.25 * 2 * per_obj / (2 + 1e-4), rel=1e-5)
+    official = det_loss(preds, t, DET)
+    assert float(losses["task0.loss_heatmap"].detach()) == float(official["task0.loss_heatmap"].detach())
+    cfg_1f = get_config("nano-1f").head.det  # velocity code weight 0.2 applies to the squared residual
+    l1f = det_loss(preds, t, cfg_1f, velocity_penalty=Penalty.L2)["task0.loss_bbox"]
+    assert float(l1f.detach()) == pytest.approx(0.25 * 2 * (2.0 + math.log(2) + 0.2 * 5.0) / (2 + 1e-4), rel=1e-5)
+    losses["task0.loss_bbox"].backward()
+    g = preds[0]["vel"].grad
+    assert g[0, 0, 63, 64] == pytest.approx(-2 * 0.25 / (2 + 1e-4), rel=1e-4)
+    assert g[0, 1, 63, 64] == pytest.approx(4 * 0.25 / (2 + 1e-4), rel=1e-4)  # 2 r with r = 0 - (-2)
+    assert preds[0]["reg"].grad[0, 0, 63, 64] == pytest.approx(-0.25 / (2 + 1e-4), rel=1e-4)  # still d|r|
+
+
+def test_flow_l2_squares_only_the_flow_residual():
+    """Motion hand case: the one flow pixel (2, 0) costs 4 under L2 (2 under L1); the offset loss keeps its L1."""
+    cfg = MotionHeadConfig(n_future=1)
+    preds, labels = _motion_case()
+    valid = torch.ones(1, 4, dtype=torch.bool)
+    out = motion_loss(preds, labels, None, valid, cfg, flow_penalty=Penalty.L2)
+    assert float(out["loss_motion_flow"].detach()) == pytest.approx(4.0, rel=1e-6)
+    assert float(out["loss_motion_offset"].detach()) == pytest.approx((3 + 3 + 0.95) / 3, rel=1e-6)
+    out["loss_motion_flow"].backward()
+    g = preds["instance_flow"].grad
+    assert g[0, 0, 0, 1, 1] == pytest.approx(-4.0) and float(g.abs().sum()) == pytest.approx(4.0)
 
 
 def test_map_loss_weighted_mean_over_pixels():

@@ -76,10 +76,10 @@ def test_bf16_train_step_updates_fp32_master_weights_and_computes_losses_in_fp32
     seen: dict[str, object] = {}
     real_task_losses = train_module.task_losses
 
-    def spy(cfg_, outputs, batch, aligned):
+    def spy(cfg_, outputs, batch, aligned, *rest):
         seen["autocast"] = torch.is_autocast_enabled("cpu")
         seen["dtypes"] = {t.dtype for t in flat(outputs)}
-        losses = real_task_losses(cfg_, outputs, batch, aligned)
+        losses = real_task_losses(cfg_, outputs, batch, aligned, *rest)
         seen["loss_dtypes"] = {v.dtype for d in losses.values() for v in d.values()}
         return losses
 

@@ -386,6 +386,33 @@ def test_train_only_changes_the_matched_modules_and_nothing_else(tmp_path):
                 collate_fn=fake_collate)
 
 
+def test_velocity_l2_iters_square_the_motion_residuals_then_return_to_l1(tmp_path):
+    """``--velocity-l2-iters 1``: iteration 0 trains with the squared velocity / flow residuals, iteration 1 with the
+    official L1; on one fixed model and batch the two penalties give different box and flow losses and the same
+    heatmap and map losses."""
+    from beverse.losses import Penalty
+    from beverse.train import forward_losses
+    cfg = toy_config()
+    trainer = Trainer(cfg, _args(tmp_path, "--max-iters", "2", "--velocity-l2-iters", "1"),
+                      dataset=FakeBEVDataset(cfg, n=2), collate_fn=fake_collate)
+    assert trainer.motion_penalty() is Penalty.L2
+    batch = fake_collate([trainer.dataset[0]])
+    trainer.module.eval()
+    with torch.no_grad():
+        _, l2 = forward_losses(trainer.module, cfg, batch, trainer.info.device, motion_penalty=Penalty.L2)
+        _, l1 = forward_losses(trainer.module, cfg, batch, trainer.info.device, motion_penalty=Penalty.L1)
+    assert float(l2["motion.loss_motion_flow"]) != pytest.approx(float(l1["motion.loss_motion_flow"]))
+    assert any(float(l2[k]) != pytest.approx(float(l1[k])) for k in l1 if k.endswith("loss_bbox"))
+    for k in [k for k in l1 if k.endswith("loss_heatmap")] + ["map.loss_semantic_seg", "motion.loss_motion_offset"]:
+        assert float(l2[k]) == pytest.approx(float(l1[k]), rel=1e-6), k
+    first = trainer.train_step(batch)
+    second = trainer.train_step(fake_collate([trainer.dataset[1]]))
+    assert (first["velocity_l2"], second["velocity_l2"]) == (1.0, 0.0)
+    assert trainer.motion_penalty() is Penalty.L1
+    with pytest.raises(SystemExit):
+        _args(tmp_path, "--velocity-l2-iters", "-1")
+
+
 def test_reinit_gives_matched_modules_their_from_scratch_init(tmp_path):
     from beverse.model.beverse import BEVerse
     from beverse.model.init import apply_prior_init
