@@ -40,7 +40,7 @@ DEFAULT_PANELS = (
     Panel("map_sum", "map loss (semantic seg.)", (30, 120, 200)),
     Panel("depth.loss_depth", "depth loss (auxiliary)", (40, 150, 80)),
     Panel("motion_sum", "motion loss", (150, 60, 170)),
-    Panel("motion.loss_motion_flow", "motion flow loss (L1)", (190, 90, 150)),
+    Panel("motion.loss_motion_flow", "motion flow loss", (190, 90, 150)),
     Panel("grad_norm", "gradient norm (before clipping)", (150, 110, 40)),
     Panel("lr", "learning rate", (120, 120, 120)),
 )
