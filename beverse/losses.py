@@ -276,8 +276,8 @@ def det_loss(preds: Sequence[Mapping[str, torch.Tensor]], targets: CenterPointTa
         if velocity_penalty is not Penalty.L1:
             per = torch.cat([per[..., :VELOCITY_COLUMNS.start], velocity_penalty(residual[..., VELOCITY_COLUMNS]),
                              per[..., VELOCITY_COLUMNS.stop:]], dim=-1)
-        l1 = (per * weights).sum() / (num + 1e-4)
-        out[f"task{g}.loss_bbox"] = BBOX_LOSS_WEIGHT * l1
+        box = (per * weights).sum() / (num + 1e-4)
+        out[f"task{g}.loss_bbox"] = BBOX_LOSS_WEIGHT * box
     return out
 
 
@@ -359,12 +359,12 @@ def _motion_vector_loss(pred: torch.Tensor, target: torch.Tensor, frame_mask: to
     t = pred.shape[1]
     valid = (target[:, :, 0] != IGNORE_INDEX) & (target[:, :, 1] != IGNORE_INDEX)  # [B, T, H, W]
     valid = valid & frame_mask[:, :, None, None]
-    l1 = penalty(pred - target).sum(dim=2)  # [B, T, H, W]
-    l1 = l1 * _discounts(t, cfg.future_discount, l1).view(1, t, 1, 1)
+    err = penalty(pred - target).sum(dim=2)  # [B, T, H, W]
+    err = err * _discounts(t, cfg.future_discount, err).view(1, t, 1, 1)
     n = valid.sum()
     if n == 0:
         return _zero(pred)
-    return l1[valid].sum() / n
+    return err[valid].sum() / n
 
 
 def _kl_loss(preds: Mapping[str, torch.Tensor], sample_mask: torch.Tensor) -> torch.Tensor:
