@@ -232,6 +232,7 @@ def test_two_steps_on_sample_data_through_the_cli(tmp_path):
 
 
 DDP_SCRIPT = """
+import gc
 import sys
 sys.path.insert(0, {tests!r})
 import torch
@@ -239,21 +240,31 @@ import torch.distributed as dist
 from train_fakes import FakeBEVDataset, fake_collate, toy_config
 from beverse.train import parse_args, Trainer, teardown_distributed
 
-cfg = toy_config()
-args = parse_args(["--config", "nano", "--dataroot", "unused", "--out", {out!r}, "--max-iters", "2",
-                   "--batch-size", "1", "--log-every", "1", "--threads", "1"])
-trainer = Trainer(cfg, args, dataset=FakeBEVDataset(cfg, n=4), collate_fn=fake_collate)
-assert dist.is_initialized() and dist.get_world_size() == 2 and dist.get_backend() == "gloo"
-assert isinstance(trainer.model, torch.nn.parallel.DistributedDataParallel)
-summary = trainer.run()
-# the replicas stay identical: compare a backbone weight across ranks
-w = next(trainer.module.img_backbone.parameters()).detach().clone()
-gathered = [torch.zeros_like(w) for _ in range(2)]
-dist.all_gather(gathered, w)
-assert torch.allclose(gathered[0], gathered[1])
-with open({out!r} + f"/rank{{dist.get_rank()}}.done", "w") as fh:
-    fh.write(str(summary["iteration"]))
-teardown_distributed()
+
+def run_rank():
+    # as `beverse train` does: the Trainer (and its DDP reducer, which holds the gloo process group) is released
+    # before the process group is destroyed, never left to interpreter finalisation
+    cfg = toy_config()
+    args = parse_args(["--config", "nano", "--dataroot", "unused", "--out", {out!r}, "--max-iters", "2",
+                       "--batch-size", "1", "--log-every", "1", "--threads", "1"])
+    trainer = Trainer(cfg, args, dataset=FakeBEVDataset(cfg, n=4), collate_fn=fake_collate)
+    assert dist.is_initialized() and dist.get_world_size() == 2 and dist.get_backend() == "gloo"
+    assert isinstance(trainer.model, torch.nn.parallel.DistributedDataParallel)
+    summary = trainer.run()
+    # the replicas stay identical: compare a backbone weight across ranks
+    w = next(trainer.module.img_backbone.parameters()).detach().clone()
+    gathered = [torch.zeros_like(w) for _ in range(2)]
+    dist.all_gather(gathered, w)
+    assert torch.allclose(gathered[0], gathered[1])
+    with open({out!r} + f"/rank{{dist.get_rank()}}.done", "w") as fh:
+        fh.write(str(summary["iteration"]))
+
+
+try:
+    run_rank()
+finally:
+    gc.collect()
+    teardown_distributed()
 """
 
 
