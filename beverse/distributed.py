@@ -23,6 +23,7 @@ brings what each wrote (and what failed) to rank 0 for the summary (:mod:`viewer
 """
 from __future__ import annotations
 
+import gc
 import os
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence, TypeVar
@@ -136,5 +137,13 @@ def setup_distributed(device: str | torch.device = "auto") -> DistInfo:
 
 
 def teardown_distributed() -> None:
+    """Destroy the process group, after collecting unreachable objects.
+
+    Whatever still references the group's work (a ``DistributedDataParallel`` reducer in a reference cycle, say)
+    would otherwise be freed during interpreter finalisation, after the group's worker threads are gone; gloo then
+    aborts the process at exit ("terminate called without an active exception"). Callers release their own
+    references (the model, the trainer) before calling this, as ``beverse train`` does by returning from ``train``.
+    """
     if dist.is_available() and dist.is_initialized():
+        gc.collect()
         dist.destroy_process_group()

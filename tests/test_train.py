@@ -232,7 +232,6 @@ def test_two_steps_on_sample_data_through_the_cli(tmp_path):
 
 
 DDP_SCRIPT = """
-import gc
 import sys
 sys.path.insert(0, {tests!r})
 import torch
@@ -263,7 +262,6 @@ def run_rank():
 try:
     run_rank()
 finally:
-    gc.collect()
     teardown_distributed()
 """
 
