@@ -168,10 +168,11 @@ def _moving_blobs(gen: torch.Generator, b: int, c: int, size: int) -> tuple[torc
     return x, v, cell[:, 1] * size + cell[:, 0]
 
 
-def _fit_displacement(past: bool, steps: int = 150) -> tuple[float, float]:
+def _fit_displacement(past: bool, steps: int = 300) -> tuple[float, float]:
     """Train a fresh nano Temporal3DConvModel + a small readout on :func:`_moving_blobs` (velocity L1 at the blob's
     present cell); ``past=False`` replaces the past frames by the present one. Returns (L1 over the last 30 steps,
-    L1 of predicting 0 on the same batches)."""
+    L1 of predicting 0 on the same batches). 300 steps: at 150 the ratio passed its 0.5 bound on earlier machines but
+    was 0.548 on an AMD EPYC with AVX-512 (the trajectory depends on the CPU's kernels); at 300 it is 0.31 there."""
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
     cfg = get_config("nano")
