@@ -9,7 +9,8 @@ import pytest
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from beverse.distributed import gather_to_main, merge_in_order, shard_groups, shard_indices, world
+from beverse.distributed import (gather_to_main, merge_in_order, shard_groups, shard_indices, teardown_distributed,
+                                 world)
 
 
 @pytest.mark.parametrize("n, w", [(0, 1), (7, 1), (7, 2), (10, 3), (2, 4)])
@@ -64,7 +65,7 @@ def _worker(rank: int, world_size: int, port: int, n: int, out: str) -> None:
         else:
             assert parts is None
     finally:
-        dist.destroy_process_group()
+        teardown_distributed()
 
 
 def _free_port() -> int:

@@ -18,6 +18,7 @@ from beverse.evaluate import (DEMO_CHECKPOINT, DET_KEYS, EVAL_SPLIT_NAME, MAP_KE
                               _make_view, complete_scenes, default_checkpoint, evaluate, format_metrics)
 from beverse.data.motion_labels import aligned_motion_labels  # noqa: E402
 from beverse.data.versions import resolve_version  # noqa: E402
+from beverse.distributed import teardown_distributed  # noqa: E402
 from beverse.model.beverse import BEVerse  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -212,7 +213,7 @@ def _eval_rank(rank: int, world_size: int, port: int, out: str) -> None:
                            verbose=False)
         assert (metrics != {}) == (rank == 0)  # only rank 0 reports
     finally:
-        dist.destroy_process_group()
+        teardown_distributed()
 
 
 def test_two_gloo_processes_evaluate_like_one(tmp_path):
