@@ -47,6 +47,7 @@ from beverse.loading import Precision, add_runtime_arguments, load_model, resolv
 from beverse.config import CLASS_NAMES, PRESETS, BEVerseConfig, ResNetConfig, SwinConfig, get_config
 from beverse.losses import (TASK_DET, TASK_MAP, TASK_MOTION, Penalty, depth_loss, det_loss, det_targets,
                             map_loss, motion_loss, scale_task_losses)
+from beverse.distill import make_teacher, scaled_distillation_losses, teacher_outputs
 from beverse.data.dataset import TRAIN_INFO_CACHE, BEVerseDataset
 from beverse.data.motion_labels import aligned_motion_labels
 from beverse.data.nuscenes import DataError
@@ -146,6 +147,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "motion flow losses square the residual instead of L1, so the temporal model learns to "
                              "carry the displacement between frames (docs/DEMO_MODEL_DEFECTS.md section 1); "
                              "default 0 (the official L1 throughout)")
+    parser.add_argument("--distill-from", type=cli_args.existing_file, default=None, metavar="CKPT",
+                        help="training aid, not in BEVerse: a frozen copy of these weights (usually the --init-from "
+                             "checkpoint; give it again on --resume) decodes the same BEV frames, and the detection "
+                             "boxes except velocity and the semantic map are pulled towards its outputs; every batch "
+                             "norm keeps its running statistics (beverse.distill: learning without forgetting)")
+    parser.add_argument("--distill-weight", type=cli_args.non_negative_float, default=1.0,
+                        help="weight of the --distill-from losses (default 1)")
     parser.add_argument("--no-past-grad", action="store_true",
                         help="encode the past frames' images without autograd (saves ~2/3 of the image "
                              "encoder's backward; the present frame trains it)")
@@ -346,14 +354,17 @@ def task_losses(cfg: BEVerseConfig, outputs: Mapping[str, Any], batch: Mapping[s
 
 def forward_losses(model: nn.Module, cfg: BEVerseConfig, batch: Mapping[str, Any], device: torch.device,
                    depth_weight: float = 0.0, precision: Precision = Precision.FP32,
-                   motion_penalty: Penalty = Penalty.L1) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                   motion_penalty: Penalty = Penalty.L1, teacher: BEVerse | None = None,
+                   distill_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """One training forward: align motion labels (on the batch's device before the move), run the model with the
     future labels, compute the task-weighted losses (plus ``depth_weight`` x the auxiliary depth loss on the present
     frame when the batch has ``gt_depth``). Returns (total loss, every scaled entry).
 
     ``precision`` bf16 / fp16: the model's forward runs under autocast (parameters stay float32: the optimizer
     updates fp32 master weights); its outputs are cast to float32 and every loss is computed outside autocast in
-    float32. ``motion_penalty``: see :func:`task_losses`."""
+    float32. ``motion_penalty``: see :func:`task_losses`. ``teacher`` (with ``distill_weight`` > 0): a frozen
+    model whose detection and map outputs on the same BEV frames the student's are pulled towards
+    (:mod:`beverse.distill`; ``distill.*`` entries)."""
     aligned = aligned_motion_labels(batch, cfg, augmented=True)
     batch = to_device(batch, device)
     aligned = to_device(aligned, device)
@@ -362,8 +373,11 @@ def forward_losses(model: nn.Module, cfg: BEVerseConfig, batch: Mapping[str, Any
         motion_kwargs = {"future_distribution_inputs": future_distribution_inputs(aligned, cfg.n_future)}
     with precision.autocast(device):
         staged = model(batch, motion_kwargs=motion_kwargs)
+        taught = teacher_outputs(teacher, staged, batch) if teacher is not None and distill_weight > 0 else None
     outputs = to_float32(staged.outputs)
     scaled = scale_task_losses(task_losses(cfg, outputs, batch, aligned, motion_penalty), cfg.head)
+    if taught is not None:
+        scaled.update(scaled_distillation_losses(outputs, to_float32(taught), distill_weight))
     if depth_weight > 0 and GT_DEPTH in batch:
         scaled["depth.loss_depth"] = depth_weight * depth_loss(staged.depth[:, -1].float(), batch[GT_DEPTH],
                                                                cfg.view_transformer.dbound)
@@ -416,15 +430,22 @@ def freeze_except(model: BEVerse, patterns: Sequence[str]) -> list[nn.Module]:
     return keep
 
 
-def set_train_mode(model: nn.Module, trainable: Sequence[nn.Module]) -> None:
+def set_train_mode(model: nn.Module, trainable: Sequence[nn.Module], frozen_bn: bool = False) -> None:
     """``model.train()``, or with ``--train-only`` (``trainable`` not empty): eval mode everywhere except the
-    trainable modules, so frozen batch norms keep their statistics and the features are the inference ones."""
+    trainable modules, so frozen batch norms keep their statistics and the features are the inference ones.
+    ``frozen_bn`` (with ``--distill-from``): every batch norm in eval mode, trainable ones included (running
+    statistics used and kept, affine parameters still trained), so the student computes what it computes at
+    inference and starts exactly at the teacher's outputs."""
     if not trainable:
         model.train()
-        return
-    model.eval()
-    for m in trainable:
-        m.train()
+    else:
+        model.eval()
+        for m in trainable:
+            m.train()
+    if frozen_bn:
+        for m in model.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.eval()
 
 
 def load_imagenet_backbone(model: BEVerse, path: str | os.PathLike) -> tuple[list[str], list[str]]:
@@ -556,6 +577,14 @@ class Trainer:
             self._print(f"training only {len(self.trainable)} modules ({n:,} parameters); the rest is frozen")
         self.module: BEVerse = module
         self.model: nn.Module = module
+        self.teacher: BEVerse | None = None
+        if getattr(args, "distill_from", None):
+            self.teacher = make_teacher(load_model(cfg, args.distill_from, device=self.info.device,
+                                                   fuse=False).model)
+            if not getattr(args, "contiguous_weights", False):
+                channels_last_weights(self.teacher)
+            self._print(f"distilling the detection boxes (velocity excepted) and the map from {args.distill_from} "
+                        f"(weight {args.distill_weight})")
         if self.info.distributed:
             ids = [self.info.local_rank] if self.info.device.type == "cuda" else None
             self.model = nn.parallel.DistributedDataParallel(module, device_ids=ids, find_unused_parameters=True)
@@ -625,11 +654,12 @@ class Trainer:
     # ---- one step -------------------------------------------------------------------------------------------
     def train_step(self, batch: Mapping[str, Any]) -> dict[str, float]:
         """Forward, backward, clip, optimizer step at ``self.iteration``; returns the logged values."""
-        set_train_mode(self.model, self.trainable)
+        set_train_mode(self.model, self.trainable, frozen_bn=self.teacher is not None)
         self.scheduler.step(self.iteration)
         penalty = self.motion_penalty()
         total, scaled = forward_losses(self.model, self.cfg, batch, self.info.device,
-                                       getattr(self.args, "depth_weight", 0.0), self.precision, penalty)
+                                       getattr(self.args, "depth_weight", 0.0), self.precision, penalty,
+                                       self.teacher, getattr(self.args, "distill_weight", 0.0))
         if not torch.isfinite(total):
             details = ", ".join(f"{k}={float(v):.4g}" for k, v in scaled.items())
             raise FloatingPointError(f"non-finite loss at iteration {self.iteration}: {details}")
