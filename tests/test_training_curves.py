@@ -10,8 +10,8 @@ import pytest
 from beverse.train_log import main as train_log_main
 from beverse.train_log import read_log, write_log
 from viewers.figures import main as figures_main
-from viewers.training_curves import (DEFAULT_PANELS, Panel, PanelGeometry, nice_ticks, running_mean,
-                                     training_figure)
+from viewers.training_curves import (DEFAULT_PANELS, DISTILL_PANEL, Panel, PanelGeometry, nice_ticks, panels_for,
+                                     running_mean, training_figure)
 
 HEADER = 52  # rows above the panels (title + legend)
 
@@ -97,3 +97,20 @@ def test_figures_cli_draws_a_log_and_refuses_a_bad_one(tmp_path, capsys):
     assert not (tmp_path / "x.png").exists()
     with pytest.raises(SystemExit):
         figures_main(["training", "--log", str(log), "--mark", "oops", "--out", str(out)])
+
+
+def test_a_distillation_run_shows_its_distillation_loss_in_the_depth_slot():
+    """A log with ``distill_sum`` and no depth loss: the fourth panel plots the distillation loss (its colour is
+    drawn there); a log with the depth loss keeps the depth panel; a log with neither keeps the defaults."""
+    g = PanelGeometry()
+    rows = [{"iteration": i, "loss": 20.0 - i / 100, "distill_sum": 0.5 + i / 1000} for i in range(10, 1001, 10)]
+    assert panels_for(rows)[3] == DISTILL_PANEL and len(panels_for(rows)) == len(DEFAULT_PANELS)
+    assert panels_for([{**r, "depth.loss_depth": 1.0} for r in rows]) == DEFAULT_PANELS
+    assert panels_for([{"iteration": 10, "loss": 1.0}]) == DEFAULT_PANELS
+    img = training_figure(rows, total_iters=1000, smooth=1, geometry=g)
+    fourth = img[HEADER:HEADER + g.height, 3 * g.width:4 * g.width]
+    assert (np.abs(fourth.astype(int) - list(DISTILL_PANEL.colour)).max(-1) <= 30).sum() > 100
+    no_distill = training_figure([{k: v for k, v in r.items() if k != "distill_sum"} for r in rows],
+                                 total_iters=1000, smooth=1, geometry=g)
+    fourth = no_distill[HEADER:HEADER + g.height, 3 * g.width:4 * g.width]
+    assert (np.abs(fourth.astype(int) - list(DISTILL_PANEL.colour)).max(-1) <= 30).sum() == 0

@@ -16,7 +16,8 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-__all__ = ["Panel", "DEFAULT_PANELS", "nice_ticks", "running_mean", "training_figure", "PanelGeometry"]
+__all__ = ["Panel", "DEFAULT_PANELS", "DISTILL_PANEL", "panels_for", "nice_ticks", "running_mean", "training_figure",
+           "PanelGeometry"]
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 INK = (40, 40, 40)
@@ -34,16 +35,28 @@ class Panel:
     colour: tuple[int, int, int]
 
 
+DEPTH_KEY = "depth.loss_depth"
 DEFAULT_PANELS = (
     Panel("loss", "total loss", (30, 30, 30)),
     Panel("3dod_sum", "detection loss (6 groups)", (214, 96, 20)),
     Panel("map_sum", "map loss (semantic seg.)", (30, 120, 200)),
-    Panel("depth.loss_depth", "depth loss (auxiliary)", (40, 150, 80)),
+    Panel(DEPTH_KEY, "depth loss (auxiliary)", (40, 150, 80)),
     Panel("motion_sum", "motion loss", (150, 60, 170)),
     Panel("motion.loss_motion_flow", "motion flow loss", (190, 90, 150)),
     Panel("grad_norm", "gradient norm (before clipping)", (150, 110, 40)),
     Panel("lr", "learning rate", (120, 120, 120)),
 )
+DISTILL_PANEL = Panel("distill_sum", "distillation loss (beverse.distill)", (40, 150, 150))
+"""Drawn in the depth panel's place for a run that logged distillation and no depth loss (``--distill-from``)."""
+
+
+def panels_for(rows: Sequence[dict[str, Any]]) -> tuple[Panel, ...]:
+    """:data:`DEFAULT_PANELS`, with :data:`DISTILL_PANEL` in place of the depth panel when ``rows`` log the
+    distillation loss and never the depth loss (so the eight slots show what the run trained)."""
+    logged = {k for r in rows for k, v in r.items() if v is not None}
+    if DISTILL_PANEL.key in logged and DEPTH_KEY not in logged:
+        return tuple(DISTILL_PANEL if p.key == DEPTH_KEY else p for p in DEFAULT_PANELS)
+    return DEFAULT_PANELS
 
 
 @dataclass(frozen=True)
@@ -164,15 +177,17 @@ def _panel(xs: np.ndarray, ys: np.ndarray, panel: Panel, x1: float, smooth: int,
 
 
 def training_figure(rows: Sequence[dict[str, Any]], total_iters: int | None = None, title: str | None = None,
-                    panels: Sequence[Panel] = DEFAULT_PANELS, smooth: int = 11, columns: int = 4,
+                    panels: Sequence[Panel] | None = None, smooth: int = 11, columns: int = 4,
                     geometry: PanelGeometry = PanelGeometry(),
                     marks: Sequence[tuple[int, str]] = ()) -> np.ndarray:
     """RGB uint8 ``[H, W, 3]`` picture of a training log ``rows`` (:func:`beverse.train_log.read_log` order).
 
     ``total_iters``: the schedule length the x axes span (the last logged iteration when omitted); ``marks``:
-    (iteration, label) events drawn as dashed verticals in every panel and named in the legend."""
+    (iteration, label) events drawn as dashed verticals in every panel and named in the legend; ``panels``:
+    :func:`panels_for` the rows when omitted."""
     if not rows:
         raise ValueError("the training log has no rows")
+    panels = panels_for(rows) if panels is None else panels
     xs = np.array([r["iteration"] for r in rows], float)
     x1 = float(total_iters) if total_iters else float(xs.max())
     tiles = [_panel(xs, np.array([float(r.get(p.key, math.nan)) if r.get(p.key) is not None else math.nan
